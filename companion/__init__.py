@@ -1,0 +1,2 @@
+"""companion: markerless precision landing."""
+__version__ = "0.1.0"

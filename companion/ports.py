@@ -1,0 +1,77 @@
+"""Ports: what the landing app needs from the world. Adapters in io/ and sim/ implement them.
+
+The control loop is driven by camera frames and uses their timestamps, so the same code runs in real
+time on the drone and in lockstep (faster than real time) in the simulator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from typing import Protocol, runtime_checkable
+
+from companion.types import Frame, FlightMode, Range, Severity, VehicleState
+
+
+class CompanionError(Exception):
+    """Base of the project's own errors."""
+
+
+class VehicleError(CompanionError):
+    """The autopilot refused, timed out, or the link is down."""
+
+
+class SensorError(CompanionError):
+    """A sensor is missing, silent or delivers garbage."""
+
+
+@runtime_checkable
+class Vehicle(Protocol):
+    """The autopilot, seen from the companion computer."""
+
+    async def connect(self) -> None:
+        """Connect and wait until telemetry flows (bounded by the adapter's timeout)."""
+
+    def state(self) -> VehicleState | None:
+        """Newest telemetry snapshot, or None before the first one."""
+
+    def states(self) -> AsyncIterator[VehicleState]:
+        """Telemetry snapshots as they arrive (newest wins, no backlog)."""
+
+    async def take_control(self) -> None:
+        """Enter the mode that accepts velocity setpoints (ArduPilot GUIDED, PX4 Offboard)."""
+
+    async def send_velocity(self, north: float, east: float, down: float, yaw_rate: float) -> None:
+        """Velocity setpoint in NED (m/s) and yaw rate (rad/s)."""
+
+    async def release_control(self, mode: FlightMode) -> None:
+        """Stop streaming setpoints and switch the autopilot to `mode` (e.g. LAND, RTL, LOITER)."""
+
+    async def land(self) -> None:
+        """Command the autopilot's own LAND."""
+
+    async def disarm(self) -> None:
+        """Disarm (only valid on the ground)."""
+
+    async def status_text(self, text: str, severity: Severity = Severity.INFO) -> None:
+        """Send a message to the ground station (MAVLink STATUSTEXT)."""
+
+    async def close(self) -> None:
+        """Release the link."""
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """Async iterator of frames; newest frame wins, never a backlog."""
+
+    def frames(self) -> AsyncIterator[Frame]: ...
+
+    async def close(self) -> None: ...
+
+
+@runtime_checkable
+class Rangefinder(Protocol):
+    """Async iterator of timestamped range readings."""
+
+    def ranges(self) -> AsyncIterator[Range]: ...
+
+    async def close(self) -> None: ...
