@@ -10,6 +10,7 @@ import sys
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("companion.cli_config", "validate a configuration file and print the effective config"),
+    "sim": ("companion.cli_sim", "fly a complete simulated precision landing (or --trials N of them)"),
 }
 
 

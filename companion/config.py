@@ -45,20 +45,27 @@ class VisionConfig(Section):
     orb_levels: int = P(4, "ORB pyramid levels", "count", ge=1, le=12)
     orb_scale_factor: float = P(1.3, "ORB pyramid scale step", "", ge=1.05, le=2.0)
     orb_fast_threshold: int = P(12, "ORB FAST corner threshold", "grey levels", ge=1, le=100)
+    orb_patch_px: int = P(31, "ORB descriptor patch size and border margin", "px", ge=9, le=63)
     ratio_test: float = P(0.8, "Lowe ratio: best/second-best Hamming distance must be below this", "", gt=0.0, le=1.0)
     max_hamming: int = P(64, "largest Hamming distance accepted for a match", "bits", ge=1, le=256)
+    image_min_contrast: float = P(2.0, "a frame whose grey-level standard deviation (inside the lens circle) is below this is blank", "grey levels", ge=0.0, le=100.0)
+    image_max_saturated: float = P(0.9, "a frame with more than this fraction of saturated pixels is invalid", "", gt=0.0, le=1.0)
     min_features: int = P(30, "fewer keypoints than this in a frame gives NoFix(too few features)", "count", ge=3, le=5000)
     min_matches: int = P(12, "fewer matches than this gives NoFix(too few matches)", "count", ge=3, le=5000)
     ransac_confidence: float = P(0.999, "RANSAC success probability P of thesis eq. 3.14", "", gt=0.5, lt=1.0)
     ransac_min_inlier_ratio: float = P(0.15, "worst inlier ratio w assumed for the iteration count", "", gt=0.01, lt=1.0)
     ransac_max_iterations: int = P(500, "cap on RANSAC hypotheses", "count", ge=10, le=100000)
+    ransac_sample_size: int = P(2, "correspondences per RANSAC hypothesis (2 is minimal; the thesis used 3)", "count", ge=2, le=3)
     ransac_threshold_m_per_m: float = P(0.012, "inlier distance on the ground per metre of height", "m/m", gt=0.0, le=0.5)
     ransac_threshold_min_m: float = P(0.01, "smallest inlier distance on the ground", "m", gt=0.0, le=1.0)
     consensus_floor: float = P(0.30, "inlier ratio below which a fit is 'no consensus' (thesis §3.4)", "", ge=0.0, le=1.0)
     min_inliers: int = P(10, "fewest inliers for a Fix", "count", ge=3, le=5000)
     ambiguity_ratio: float = P(0.7, "second-best distinct hypothesis support / best above this is 'ambiguous'", "", gt=0.0, le=1.0)
     ambiguity_separation_m_per_m: float = P(0.08, "hypotheses further apart than this (per metre of height) count as distinct", "m/m", gt=0.0, le=2.0)
+    repeat_hamming: int = P(50, "a feature with two candidates this close, far apart on the ground, counts as repeated", "bits", ge=0, le=256)
+    repetition_fraction: float = P(0.3, "share of repeated features above which a failed fit is reported 'ambiguous'", "", gt=0.0, le=1.0)
     gate_radius_m_per_m: float = P(0.25, "match gating radius around a predicted offset, per metre of height (0 disables)", "m/m", ge=0.0, le=5.0)
+    gate_yaw_tolerance_deg: float = P(10.0, "yaw uncertainty allowed by the match gate when the predicted yaw is known", "deg", ge=0.0, le=90.0)
 
 
 class TeachConfig(Section):
@@ -131,6 +138,10 @@ class CameraConfig(Section):
     source: str = P("0", "OpenCV source: device index, /dev/videoN, GStreamer pipeline, video file or image folder", "")
     fps: float = P(15.0, "frame rate", "Hz", gt=0.5, le=200.0)
     reconnect_s: float = P(2.0, "reopen the device after this long without frames", "s", gt=0.0, le=60.0)
+    width_px: int = P(0, "requested capture width (0: the device's default)", "px", ge=0, le=8192)
+    height_px: int = P(0, "requested capture height (0: the device's default)", "px", ge=0, le=8192)
+    stall_timeout_s: float = P(10.0, "frames() raises SensorError after this long without any frame", "s", gt=0.0, le=600.0)
+    summary_s: float = P(5.0, "interval of the capture rate and latency log line", "s", gt=0.0, le=3600.0)
 
 
 class RangefinderConfig(Section):
@@ -141,6 +152,10 @@ class RangefinderConfig(Section):
     baud: int = P(115200, "serial baud rate of the SF30", "baud", ge=1200, le=3000000)
     min_m: float = P(0.2, "shortest valid range", "m", ge=0.0, le=10.0)
     max_m: float = P(100.0, "longest valid range", "m", gt=0.5, le=1000.0)
+    protocol: Literal["binary", "ascii", "auto"] = P("binary", "SF30 serial output: two-byte binary, ASCII lines, or detected from the stream", "")
+    silence_s: float = P(0.3, "no reading for this long yields Range(valid=False)", "s", gt=0.0, le=60.0)
+    reconnect_s: float = P(2.0, "reopen the serial port after this long without any byte, and retry a failed open this often", "s", gt=0.0, le=600.0)
+    summary_s: float = P(5.0, "interval of the rangefinder rate log line", "s", gt=0.0, le=3600.0)
 
 
 class VehicleConfig(Section):
@@ -152,6 +167,13 @@ class VehicleConfig(Section):
     command_timeout_s: float = P(3.0, "time allowed for one command's answer", "s", gt=0.0, le=60.0)
     setpoint_rate_hz: float = P(15.0, "velocity setpoint stream rate", "Hz", ge=2.0, le=100.0)
     setpoint_watchdog_s: float = P(0.5, "zero velocity is sent when the core produced no setpoint for this long", "s", gt=0.0, le=10.0)
+    link_timeout_s: float = P(2.0, "no HEARTBEAT from the autopilot for this long: the link counts as lost", "s", ge=0.2, le=60.0)
+    telemetry_rate_hz: float = P(25.0, "rate requested for attitude and local position (ArduPilot streams)", "Hz", ge=1.0, le=100.0)
+    rangefinder_rate_hz: float = P(20.0, "rate requested for DISTANCE_SENSOR", "Hz", ge=1.0, le=100.0)
+    status_rate_hz: float = P(4.0, "rate requested for landed state, mission progress and home", "Hz", ge=0.2, le=50.0)
+    configure_rates: bool = P(True, "request the message rates above from the autopilot at connect (SET_MESSAGE_INTERVAL)", "")
+    mission_timeout_s: float = P(15.0, "time allowed to download the mission", "s", gt=0.0, le=600.0)
+    offboard_preroll_s: float = P(0.5, "PX4: setpoints streamed before Offboard is requested", "s", ge=0.0, le=5.0)
 
 
 class MqttConfig(Section):
@@ -166,6 +188,25 @@ class MqttConfig(Section):
     tls: bool = P(False, "use TLS", "")
     status_rate_hz: float = P(5.0, "status publish rate", "Hz", gt=0.0, le=5.0)
     queue_size: int = P(100, "outgoing messages buffered before the oldest is dropped", "count", ge=1, le=100000)
+    password_file: str = P("", "file holding the broker password (overrides password; empty: none)", "path")
+    tls_ca_file: str = P("", "CA certificates that sign the broker's certificate (empty: system CAs)", "path")
+    tls_cert_file: str = P("", "client certificate for TLS client authentication (empty: none)", "path")
+    tls_key_file: str = P("", "private key of the client certificate", "path")
+    client_id: str = P("", "MQTT client identifier (empty: companion-<vehicle_id>)", "")
+    keepalive_s: int = P(10, "MQTT keepalive; a dead broker is noticed within about 1.5 times this", "s", ge=2, le=3600)
+    connect_timeout_s: float = P(5.0, "time allowed for one connection attempt", "s", gt=0.0, le=120.0)
+    publish_timeout_s: float = P(2.0, "time allowed for one publish or subscribe", "s", gt=0.0, le=120.0)
+    reconnect_min_s: float = P(0.5, "first reconnect delay; doubles per failure, with jitter", "s", gt=0.0, le=60.0)
+    reconnect_max_s: float = P(3.0, "longest reconnect delay", "s", gt=0.0, le=600.0)
+    max_command_bytes: int = P(1024, "commands larger than this are rejected unread", "bytes", ge=64, le=65536)
+
+    @model_validator(mode="after")
+    def _check_backoff(self) -> MqttConfig:
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("mqtt.reconnect_min_s must not exceed mqtt.reconnect_max_s")
+        if bool(self.tls_cert_file) != bool(self.tls_key_file):
+            raise ValueError("mqtt.tls_cert_file and mqtt.tls_key_file must be given together")
+        return self
 
 
 class RecordConfig(Section):
@@ -279,7 +320,7 @@ def render_toml(cfg: Config | None = None) -> str:
            "# documented with its unit, range and default. Unknown keys are refused.", ""]
     top = type(cfg).model_fields
     out.append(f"schema_version = {cfg.schema_version}")
-    for name, info in top.items():
+    for name in top:
         sub = getattr(cfg, name)
         if not isinstance(sub, BaseModel):
             continue

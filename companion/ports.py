@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from typing import Protocol, runtime_checkable
 
-from companion.types import Frame, FlightMode, Range, Severity, VehicleState
+from companion.types import FlightMode, Frame, Range, Severity, VehicleState
 
 
 class CompanionError(Exception):
@@ -43,8 +43,9 @@ class Vehicle(Protocol):
     async def send_velocity(self, north: float, east: float, down: float, yaw_rate: float) -> None:
         """Velocity setpoint in NED (m/s) and yaw rate (rad/s)."""
 
-    async def release_control(self, mode: FlightMode) -> None:
-        """Stop streaming setpoints and switch the autopilot to `mode` (e.g. LAND, RTL, LOITER)."""
+    async def release_control(self, mode: FlightMode | None) -> None:
+        """Stop streaming setpoints and switch the autopilot to `mode` (e.g. LAND, RTL, LOITER);
+        None leaves the mode as it is (the pilot has taken over)."""
 
     async def land(self) -> None:
         """Command the autopilot's own LAND."""

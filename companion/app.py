@@ -1,0 +1,379 @@
+"""The application: asyncio wiring of the ports to the pure core.
+
+One asyncio.TaskGroup holds the long-lived tasks (rangefinder reader, control loop, and the optional
+ground link); vision runs off the event loop with asyncio.to_thread, newest frame wins. The control
+loop is clocked by camera frames (with a timeout, so a silent camera is noticed), feeds the
+LandingMachine and carries out what it says. The same code flies the built-in simulator (lockstep or
+real time), ArduPilot SITL and a real vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+from companion.config import Config
+from companion.geometry import vertical_height
+from companion.landing.machine import ACTIVE, Action, Command, Inputs, LandingMachine, LandingState, Outputs
+from companion.ports import Camera, CompanionError, Rangefinder, Vehicle, VehicleError
+from companion.teach.session import TeachSession, load_summary
+from companion.teach.store import KeyframeStore, StoreError
+from companion.types import Fix, FlightMode, Frame, NoFix, Range, Severity, VehicleState
+from companion.vision.localizer import GroundFeatures, Localizer
+
+log = logging.getLogger("companion.app")
+
+
+class FrameSource(Protocol):
+    """Newest camera frame, or None when none arrived within `timeout_s`."""
+
+    async def next_frame(self, timeout_s: float) -> Frame | None: ...
+
+    def want_images(self, wanted: bool) -> None:
+        """Hint: the app does not need images now (a simulator may skip rendering)."""
+
+
+class NewestFrame:
+    """FrameSource over a Camera port: a task keeps only the newest frame."""
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self._frame: Frame | None = None
+        self._new = asyncio.Event()
+
+    async def pump(self) -> None:
+        async for f in self.camera.frames():
+            self._frame = f
+            self._new.set()
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._new.wait()
+        except TimeoutError:
+            return None
+        self._new.clear()
+        return self._frame
+
+    def want_images(self, wanted: bool) -> None:
+        return None
+
+
+@dataclass
+class RunResult:
+    states: list[str] = field(default_factory=list)
+    final_state: str = ""
+    transitions: list[dict[str, Any]] = field(default_factory=list)
+    frames: int = 0
+    vision_ms: list[float] = field(default_factory=list)
+    fixes: int = 0
+    nofixes: int = 0
+
+
+class App:
+    """Companion application. `run()` until `stop()` or, with `exit_when_done`, the landing has ended."""
+
+    def __init__(self, cfg: Config, *, vehicle: Vehicle, frames: FrameSource, rangefinder: Rangefinder,
+                 localizer: Localizer, store_path: Path, calibration_hash: str,
+                 clock: Callable[[], float] = time.monotonic, record_dir: Path | None = None,
+                 exit_when_done: bool = False, frame_hook: Callable[[dict[str, Any]], None] | None = None,
+                 commands: asyncio.Queue[Command] | None = None, status_hook: Callable[[dict[str, Any]], None] | None = None,
+                 watchdog: Callable[[], None] | None = None, max_duration_s: float | None = None) -> None:
+        self.cfg = cfg
+        self.vehicle = vehicle
+        self.frames = frames
+        self.rangefinder = rangefinder
+        self.localizer = localizer
+        self.store_path = store_path
+        self.calibration_hash = calibration_hash
+        self.clock = clock
+        self.exit_when_done = exit_when_done
+        self.frame_hook = frame_hook
+        self.status_hook = status_hook
+        self.watchdog = watchdog
+        self.max_duration_s = max_duration_s
+        self.commands: asyncio.Queue[Command] = commands or asyncio.Queue(maxsize=16)
+        self.machine = LandingMachine(cfg)
+        self.result = RunResult()
+        self.range: Range | None = None
+        self.features: dict[int, GroundFeatures] = {}
+        self.teach: TeachSession | None = None
+        self.store: KeyframeStore | None = None
+        self._stop = asyncio.Event()
+        self._fault: str | None = None
+        self._teach_done = False
+        self._records: IO[str] | None = None
+        if record_dir is not None:
+            record_dir.mkdir(parents=True, exist_ok=True)
+            self._records = (record_dir / "frames.jsonl").open("a", encoding="utf-8")
+        self._last_summary = 0.0
+        self._t0: float | None = None
+
+    # ---- lifecycle ------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def run(self) -> RunResult:
+        await self._timed(self.vehicle.connect(), self.cfg.vehicle.connect_timeout_s, "connect")
+        self._resume_from_store()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                readers = [tg.create_task(self._range_task(), name="rangefinder")]
+                if isinstance(self.frames, NewestFrame):
+                    readers.append(tg.create_task(self.frames.pump(), name="camera"))
+                ctl = tg.create_task(self._control_loop(), name="control")
+                ctl.add_done_callback(lambda _t: self._stop.set())
+                await self._stop.wait()
+                for t in readers:  # the readers end with the control loop
+                    t.cancel()
+        except* asyncio.CancelledError:
+            pass
+        finally:
+            if self._records:
+                self._records.close()
+            if self.store:
+                self.store.close()
+        self.result.final_state = self.machine.state.value
+        return self.result
+
+    async def shutdown_landing(self) -> None:
+        """SIGTERM path: mid-landing, hand the vehicle to the autopilot's LAND before exiting."""
+        if self.machine.state in ACTIVE:
+            with contextlib.suppress(CompanionError, TimeoutError):
+                await self._timed(self.vehicle.release_control(FlightMode.LAND), self.cfg.vehicle.command_timeout_s,
+                                  "release")
+                await self._say(Severity.WARNING, "PL companion stopping: vehicle handed to LAND")
+        self.stop()
+
+    # ---- helpers ----------------------------------------------------------------------------------------
+    async def _timed(self, aw: Awaitable[Any], timeout_s: float, what: str) -> Any:
+        try:
+            async with asyncio.timeout(timeout_s):
+                return await aw
+        except TimeoutError:
+            raise VehicleError(f"{what}: no answer within {timeout_s:g} s") from None
+
+    async def _say(self, sev: Severity, text: str) -> None:
+        log.log(logging.WARNING if sev <= Severity.WARNING else logging.INFO, "%s", text)
+        try:
+            await self._timed(self.vehicle.status_text(text, sev), self.cfg.vehicle.command_timeout_s, "statustext")
+        except CompanionError as e:
+            log.warning("status text not sent: %s", e)
+
+    def _resume_from_store(self) -> None:
+        """A completed store of this flight on disk: load it (a restart mid-flight resumes)."""
+        if not self.store_path.exists():
+            return
+        try:
+            store = KeyframeStore.open(self.store_path, self.calibration_hash)
+            if not store.complete:
+                store.close()
+                return
+            summary, feats = load_summary(store)
+        except (StoreError, ValueError) as e:
+            log.error("keyframe store refused: %s", e)
+            self._startup_warning = f"PL teach store refused: {e}"
+            return
+        self.store, self.features = store, feats
+        self.machine.set_teach(summary)
+        if store.meta("landing_active") == "1":
+            self.commands.put_nowait(Command.START)
+        log.info("resumed %d keyframes from %s", len(feats), self.store_path)
+
+    async def _range_task(self) -> None:
+        async for r in self.rangefinder.ranges():
+            self.range = r
+
+    # ---- the control loop ---------------------------------------------------------------------------------
+    async def _control_loop(self) -> None:
+        if getattr(self, "_startup_warning", None):
+            await self._say(Severity.ERROR, self._startup_warning)
+        period = 1.0 / self.cfg.camera.fps
+        last_frame_t: float | None = None
+        while not self._stop.is_set():
+            self.frames.want_images(self.machine.state in ACTIVE or self.machine.state in
+                                    (LandingState.IDLE, LandingState.ASCEND_RECORD))
+            frame = await self.frames.next_frame(timeout_s=max(3 * period, 0.2))
+            await asyncio.sleep(0)  # let the readers store what arrived with this frame
+            now = self.clock()
+            if self._t0 is None:
+                self._t0 = now
+            if frame is not None and frame.image is not None:
+                last_frame_t = frame.t
+            vs = self.vehicle.state()
+            cmd = None
+            with contextlib.suppress(asyncio.QueueEmpty):
+                cmd = self.commands.get_nowait()
+            vision: Fix | NoFix | None = None
+            vision_ne: tuple[float, float] | None = None
+            t_vis = 0.0
+            try:
+                if frame is not None and frame.image is not None and vs is not None:
+                    await self._teach_step(frame, vs)
+                    vision, t_vis = await self._vision_step(frame, vs)
+                    vision_ne = (vs.position.north, vs.position.east)
+            except CompanionError as e:
+                self._fault = f"{type(e).__name__}: {e}"
+            except Exception as e:  # a bug in the pipeline must not keep a sick vehicle flying
+                log.exception("pipeline error")
+                self._fault = f"{type(e).__name__}: {e}"
+            inp = Inputs(now=now, vehicle=vs, range=self.range, frame_t=last_frame_t, vision=vision,
+                         vision_ekf_ne=vision_ne, teach_done=self._teach_done, command=cmd, fault=self._fault)
+            out = self.machine.step(inp)
+            self._teach_done = False
+            self._fault = None
+            await self._carry_out(out)
+            self._record(frame, vs, vision, out, t_vis)
+            if self.watchdog is not None and (out.setpoint is not None or self.machine.state not in ACTIVE):
+                self.watchdog()
+            if self.exit_when_done and self._done(vs):
+                break
+            if self.max_duration_s is not None and now - self._t0 > self.max_duration_s:
+                log.warning("run time limit reached")
+                break
+
+    def _done(self, vs: VehicleState | None) -> bool:
+        st = self.machine.state
+        landed = vs is not None and not vs.in_air
+        return (st is LandingState.LANDED and landed) or (st is LandingState.FALLBACK and landed) or \
+            (st is LandingState.IDLE and any(h.prev in (LandingState.LANDED, LandingState.FALLBACK)
+                                            for h in self.machine.history))
+
+    async def _teach_step(self, frame: Frame, vs: VehicleState) -> None:
+        st = self.machine.state
+        if st is not LandingState.ASCEND_RECORD:
+            return
+        if self.teach is None:
+            flight = f"{frame.t:.3f}"
+            self.store = await asyncio.to_thread(KeyframeStore.create, self.store_path, self.calibration_hash, flight)
+            self.teach = TeachSession(self.cfg, self.localizer, self.store)
+            self.teach.set_ground(vs.position.north, vs.position.east)
+        teach = self.teach
+        h = self._height(vs)
+        if h is None:
+            return
+        took = await asyncio.to_thread(teach.consider, frame, vs.attitude, h, vs.position.north, vs.position.east,
+                                       vs.position.down)
+        if took and teach.count % 10 == 1:
+            await self._say(Severity.INFO, f"PL teach: {teach.count} keyframes, {h:.1f} m")
+        climb_over = teach.count >= 5 and h > 2.0 and abs(vs.velocity.down) < 0.1 and \
+            (vs.mode is not FlightMode.AUTO or teach.policy.done)
+        if teach.policy.done or climb_over:
+            summary = await asyncio.to_thread(teach.finish)
+            assert self.store is not None
+            _, self.features = await asyncio.to_thread(load_summary, self.store)
+            self.machine.set_teach(summary)
+            self._teach_done = True
+            ok = sum(1 for lk in teach.links if lk.ok)
+            await self._say(Severity.INFO, f"PL teach done: {teach.count} keyframes, {ok}/{len(teach.links)} chained, "
+                                           f"learnability {summary.learnability:.2f}")
+
+    def _height(self, vs: VehicleState) -> float | None:
+        r = self.range
+        if r is None or not r.usable:
+            return None
+        return vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch)
+
+    async def _vision_step(self, frame: Frame, vs: VehicleState) -> tuple[Fix | NoFix | None, float]:
+        req = self.machine.vision_request()
+        h = self._height(vs)
+        if req is None or h is None or self.machine.teach is None:
+            return None, 0.0
+        kfs = self.machine.teach.keyframes
+        att = vs.attitude
+
+        def work() -> Fix | NoFix:
+            first: Fix | NoFix | None = None
+            for pos, pred in zip(req.keyframes, req.predicted, strict=True):
+                info = kfs[pos]
+                res = self.localizer.locate(frame, att, h, self.features[info.index], info.index, pred)
+                if isinstance(res, Fix):
+                    return res
+                first = first or res
+            assert first is not None
+            return first
+
+        t0 = time.perf_counter()
+        res = await asyncio.to_thread(work)
+        ms = (time.perf_counter() - t0) * 1000.0
+        self.result.vision_ms.append(ms)
+        if isinstance(res, Fix):
+            self.result.fixes += 1
+        else:
+            self.result.nofixes += 1
+        return res, ms
+
+    async def _carry_out(self, out: Outputs) -> None:
+        tr = out.transition
+        if tr is not None:
+            self.result.states.append(tr.next.value)
+            self.result.transitions.append({"t": tr.t, "from": tr.prev.value, "to": tr.next.value,
+                                            "event": tr.event.name, "detail": tr.detail})
+            if self.store is not None:
+                self.store.set_meta("landing_active", "1" if tr.next in ACTIVE else "0")
+            try:
+                await self._action(tr.action)
+            except CompanionError as e:
+                self._fault = f"{tr.action.value} failed: {e}"
+        for sev, text in out.messages:
+            await self._say(sev, text)
+        if out.setpoint is not None:
+            sp = out.setpoint
+            try:
+                await self._timed(self.vehicle.send_velocity(sp.north, sp.east, sp.down, sp.yaw_rate),
+                                  self.cfg.vehicle.command_timeout_s, "setpoint")
+            except CompanionError as e:
+                self._fault = f"setpoint failed: {e}"
+        if self.status_hook is not None:
+            self.status_hook(dict(out.info))
+
+    async def _action(self, action: Action) -> None:
+        to = self.cfg.vehicle.command_timeout_s
+        if action is Action.TAKE_CONTROL:
+            await self._timed(self.vehicle.take_control(), to, "take control")
+        elif action is Action.RELEASE_FALLBACK:
+            await self._timed(self.vehicle.release_control(FlightMode[self.cfg.safety.fallback_mode]), to, "release")
+        elif action is Action.RELEASE_TO_PILOT:
+            await self._timed(self.vehicle.release_control(None), to, "release")
+        elif action is Action.DISARM:
+            await self._timed(self.vehicle.disarm(), to, "disarm")
+
+    def _record(self, frame: Frame | None, vs: VehicleState | None, vision: Fix | NoFix | None, out: Outputs,
+                vision_ms: float) -> None:
+        self.result.frames += 1
+        rec: dict[str, Any] = {"t": out.info.get("t", None) or (vs.t if vs else None), "seq": frame.seq if frame else None,
+                               "state": out.state.value, **out.info}
+        if vs is not None:
+            rec["ekf"] = [vs.position.north, vs.position.east, vs.position.down]
+        if isinstance(vision, Fix):
+            rec["fix"] = {"kf": vision.keyframe, "dx": vision.dx, "dy": vision.dy, "dyaw": vision.dyaw,
+                          "inliers": vision.inliers, "matches": vision.matches, "consensus": vision.consensus,
+                          "rms_m": vision.rms_m}
+        elif isinstance(vision, NoFix):
+            rec["nofix"] = {"kf": vision.keyframe, "reason": vision.reason.name, "matches": vision.matches,
+                            "consensus": vision.consensus}
+        if out.setpoint is not None:
+            rec["setpoint"] = [out.setpoint.north, out.setpoint.east, out.setpoint.down]
+        if vision:
+            rec["vision_ms"] = round(vision_ms, 2)
+        est = self.machine.position_estimate()
+        if est is not None:
+            rec["est"] = [float(est[0]), float(est[1])]
+        if self.frame_hook is not None:
+            self.frame_hook(rec)
+        if self._records is not None:
+            self._records.write(json.dumps(rec, default=_json_default) + "\n")
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)

@@ -1,0 +1,108 @@
+"""`companion sim`: a full simulated flight (teach, fly out, RTL, precision landing) through the app."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from companion.config import ConfigError, load_config
+from companion.sim.harness import Scenario
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="configuration file (default: built-in defaults)")
+    p.add_argument("--world", help="world description file (TOML)")
+    p.add_argument("--ground", help="build the world from this single photograph")
+    p.add_argument("--gsd", type=float, help="ground sample distance of --ground (m/px)")
+    p.add_argument("--surface", help="surface texture over the default site (for experiments)")
+    p.add_argument("--surface-gsd", type=float, help="ground sample distance of --surface (m/px)")
+    p.add_argument("--wind", type=float, default=3.0, help="mean wind (m/s)")
+    p.add_argument("--gust", type=float, default=5.0, help="gust peak (m/s)")
+    p.add_argument("--offset", type=float, help="GPS/EKF error at landing (m); random 1-3 m if omitted")
+    p.add_argument("--path", choices=("straight", "diagonal", "curved"), default="diagonal")
+    p.add_argument("--lens", choices=("fisheye", "pinhole"), default="fisheye")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--trials", type=int, default=1, help="number of seeded trials (parallel processes)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes for --trials")
+    p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of lockstep")
+    p.add_argument("--no-effects", action="store_true", help="render without sensor noise and blur")
+    p.add_argument("--out", default="runs/sim", help="output folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+
+
+def _scenario(args: argparse.Namespace, seed: int) -> Scenario:
+    return Scenario(seed=seed, world=args.world, ground=args.ground, gsd_m_per_px=args.gsd, surface=args.surface,
+                    surface_gsd=args.surface_gsd, wind_m_s=args.wind, gust_m_s=args.gust, offset_m=args.offset,
+                    path=args.path, lens=args.lens, effects=not args.no_effects)
+
+
+def _one(sc: Scenario, config: str | None, out: str, realtime: bool, report: bool) -> dict[str, Any]:
+    from companion.sim.trial import run_trial
+    return run_trial(sc, load_config(config), Path(out), realtime=realtime, report=report)
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    errs = [r["landing_error_m"] for r in results if r["landing_error_m"] is not None]
+    base = [r["baseline_error_m"] for r in results if r["baseline_error_m"] is not None]
+    nan = math.nan
+    return {
+        "trials": len(results),
+        "mean_error_m": round(statistics.fmean(errs), 4) if errs else nan,
+        "std_error_m": round(statistics.pstdev(errs), 4) if len(errs) > 1 else 0.0 if errs else nan,
+        "max_error_m": round(max(errs), 4) if errs else nan,
+        "success_rate": round(sum(r["success"] for r in results) / max(1, len(results)), 4),
+        "baseline_mean_error_m": round(statistics.fmean(base), 4) if base else nan,
+        "landed": len(errs),
+        "fallbacks": sum("FALLBACK" in r["states"] for r in results),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        load_config(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    if args.trials <= 1:
+        res = _one(_scenario(args, args.seed), args.config, str(out), args.realtime, True)
+        err, base = res["landing_error_m"], res["baseline_error_m"]
+        print(f"states: {' -> '.join(res['states'])}")
+        print(f"precision landing error: {err if err is not None else 'did not land'} m "
+              f"(success: {res['success']})")
+        print(f"plain RTL landing error in the same conditions: {base} m")
+        print(f"sim time {res['sim_time_s']} s, wall time {res['wall_time_s']} s, vision median "
+              f"{res['vision_ms_median']} ms, render median {res['render_ms_median']} ms")
+        print(f"report: {out / 'landing.png'}, {out / 'landing.json'}")
+        if args.json:
+            print(json.dumps({k: res[k] for k in ("landing_error_m", "baseline_error_m", "success", "states")}))
+        return 0 if res["success"] else 3
+    results: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as ex:
+        futs = [ex.submit(_one, _scenario(args, args.seed + i), args.config, str(out / f"trial_{i:03d}"),
+                          args.realtime, False) for i in range(args.trials)]
+        for n, f in enumerate(as_completed(futs), 1):
+            r = f.result()
+            results.append(r)
+            print(f"\r[{'#' * (20 * n // args.trials):<20}] {n}/{args.trials} last error "
+                  f"{r['landing_error_m']} m", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    results.sort(key=lambda r: r["seed"])
+    print(f"{'seed':>5} {'path':>9} {'wind':>9} {'error m':>8} {'RTL m':>7} ok  states")
+    for r in results:
+        print(f"{r['seed']:>5} {r['path']:>9} {r['wind_m_s']:>4.0f}/{r['gust_m_s']:<4.0f} "
+              f"{r['landing_error_m'] if r['landing_error_m'] is not None else 'n/a':>8} "
+              f"{r['baseline_error_m']:>7} {'y' if r['success'] else 'n'}   {'>'.join(s[:4] for s in r['states'])}")
+    s = summarise(results)
+    print(f"mean {s['mean_error_m']} m, std {s['std_error_m']} m, max {s['max_error_m']} m, success "
+          f"{100 * s['success_rate']:.0f} %, plain RTL mean {s['baseline_mean_error_m']} m")
+    (out / "summary.json").write_text(json.dumps({"summary": s, "trials": results}, indent=2))
+    if args.json:
+        print(json.dumps(s))
+    return 0

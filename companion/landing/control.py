@@ -1,0 +1,54 @@
+"""PI position control with anti-windup and height-scaled speed limits (thesis §3.5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import ControlConfig
+
+F64 = NDArray[np.float64]
+
+
+class PositionController:
+    """Horizontal velocity command from a horizontal position error (NED, metres)."""
+
+    def __init__(self, cfg: ControlConfig) -> None:
+        self.cfg = cfg
+        self.integral = np.zeros(2)
+        self.t_last: float | None = None
+
+    def reset(self) -> None:
+        self.integral = np.zeros(2)
+        self.t_last = None
+
+    def speed_limit(self, height_m: float) -> float:
+        c = self.cfg
+        return min(c.max_speed_m_s, max(c.min_speed_limit_m_s, c.max_speed_per_m * max(height_m, 0.0)))
+
+    def update(self, t: float, error_ne: F64, height_m: float) -> F64:
+        """Velocity (north, east) in m/s that drives `error_ne` (target minus position) to zero."""
+        c = self.cfg
+        dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
+        self.t_last = t
+        limit = self.speed_limit(height_m)
+        p = c.kp * np.asarray(error_ne, dtype=float)
+        self.integral = self.integral + c.ki * np.asarray(error_ne, dtype=float) * dt
+        n = float(np.hypot(*self.integral))
+        if n > c.integral_limit_m_s:  # anti-windup: bound the integral term itself
+            self.integral *= c.integral_limit_m_s / n
+        v = p + self.integral
+        speed = float(np.hypot(*v))
+        if speed > limit:
+            v *= limit / speed
+            # conditional integration: do not let the integral grow while saturated
+            self.integral -= c.ki * np.asarray(error_ne, dtype=float) * dt
+        return v
+
+
+def height_hold(target_m: float, height_m: float, kp: float, max_rate_m_s: float) -> float:
+    """Down velocity (m/s, NED: positive descends) that holds `target_m` above ground."""
+    vd = kp * (height_m - target_m)
+    return float(max(-max_rate_m_s, min(max_rate_m_s, vd))) if math.isfinite(vd) else 0.0

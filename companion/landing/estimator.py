@@ -1,0 +1,102 @@
+"""Position of the vehicle relative to the landing target, from visual fixes and the autopilot's estimate.
+
+The autopilot's local position (EKF) is smooth but carries a slowly drifting GPS error of metres;
+a visual fix is exact but intermittent. Like ArduPilot's precision landing, we estimate the EKF's
+offset from the visual frame: bias = ekf_position - visual_position. Between fixes the bias is held,
+so the position estimate (ekf - bias) follows the vehicle at telemetry rate; a fix updates the bias
+through a small Kalman filter after an innovation gate, so one wrong fix never moves the vehicle.
+All positions are horizontal NED (north, east) in metres relative to the ground anchor keyframe.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+class Judgement(enum.Enum):
+    """What perception amounts to, so the state machine never reasons about raw inliers."""
+
+    NEVER_SEEN = "never seen"
+    FOUND = "found"
+    RECENTLY_LOST = "recently lost"
+    LOST = "lost"
+
+
+@dataclass(frozen=True, slots=True)
+class GateResult:
+    accepted: bool
+    innovation_m: float
+    gate_m: float
+    reinitialised: bool
+
+
+class BiasEstimator:
+    """Kalman filter on the 2-D EKF-minus-visual bias, with an innovation gate."""
+
+    def __init__(self, *, drift_m_per_sqrt_s: float = 0.05, gate_sigma: float = 4.0, gate_min_m: float = 0.15,
+                 reject_limit: int = 6, reinit_consensus: float = 0.5) -> None:
+        self.drift_m_per_sqrt_s = drift_m_per_sqrt_s
+        self.gate_sigma = gate_sigma
+        self.gate_min_m = gate_min_m
+        self.reject_limit = reject_limit
+        self.reinit_consensus = reinit_consensus
+        self.bias: F64 | None = None
+        self.var_m2 = 0.0
+        self.t_update: float | None = None
+        self.t_fix: float | None = None
+        self.rejects = 0
+
+    def _predict(self, t: float) -> None:
+        if self.t_update is not None and t > self.t_update:
+            self.var_m2 += self.drift_m_per_sqrt_s**2 * (t - self.t_update)
+            self.t_update = t
+
+    def update(self, t: float, ekf_ne: F64, visual_ne: F64, meas_var_m2: float, consensus: float) -> GateResult:
+        """Fold in one visual position (relative to the anchor) taken when the EKF read `ekf_ne`."""
+        z = np.asarray(ekf_ne, dtype=float) - np.asarray(visual_ne, dtype=float)
+        meas_var_m2 = max(meas_var_m2, 1e-6)
+        if self.bias is None:
+            self.bias, self.var_m2, self.t_update, self.t_fix, self.rejects = z, meas_var_m2, t, t, 0
+            return GateResult(True, 0.0, math.inf, True)
+        self._predict(t)
+        innov = z - self.bias
+        dist = float(np.hypot(innov[0], innov[1]))
+        gate = max(self.gate_min_m, self.gate_sigma * math.sqrt(self.var_m2 + meas_var_m2))
+        if dist > gate:
+            self.rejects += 1
+            if self.rejects >= self.reject_limit and consensus >= self.reinit_consensus:
+                # The filter has been wrong for a while and a strong fix disagrees: start again from it.
+                self.bias, self.var_m2, self.t_fix, self.rejects = z, meas_var_m2, t, 0
+                return GateResult(True, dist, gate, True)
+            return GateResult(False, dist, gate, False)
+        gain = self.var_m2 / (self.var_m2 + meas_var_m2)
+        self.bias = self.bias + gain * innov
+        self.var_m2 = (1.0 - gain) * self.var_m2
+        self.t_fix, self.rejects = t, 0
+        return GateResult(True, dist, gate, False)
+
+    def position(self, ekf_ne: F64) -> F64 | None:
+        """Estimated position relative to the anchor, or None before the first accepted fix."""
+        if self.bias is None:
+            return None
+        return np.asarray(ekf_ne, dtype=float) - self.bias
+
+    def fix_age(self, now: float) -> float:
+        return math.inf if self.t_fix is None else now - self.t_fix
+
+    def judgement(self, now: float, recently_lost_s: float, lost_s: float) -> Judgement:
+        if self.t_fix is None:
+            return Judgement.NEVER_SEEN
+        age = now - self.t_fix
+        if age <= recently_lost_s:
+            return Judgement.FOUND
+        if age <= lost_s:
+            return Judgement.RECENTLY_LOST
+        return Judgement.LOST

@@ -1,0 +1,559 @@
+"""The landing state machine (DESIGN.md §6): pure, clocked by the inputs' timestamps.
+
+`LandingMachine.step(inputs) -> Outputs` is the whole interface: no awaits, no I/O, no wall clock.
+Each state has one handler that looks at the inputs and returns an event (or none); the table
+TRANSITIONS maps (state, event) to the next state and the action the app must carry out; one method,
+`_switch`, changes state, stamps the entry time and emits the transition and its GCS message.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config
+from companion.geometry import rot_2d, vertical_height
+from companion.landing.control import PositionController, height_hold
+from companion.landing.estimator import BiasEstimator, GateResult, Judgement
+from companion.teach.model import TeachSummary
+from companion.types import Fix, FlightMode, NoFix, Range, Severity, VehicleState
+
+F64 = NDArray[np.float64]
+
+
+class LandingState(enum.Enum):
+    IDLE = "IDLE"
+    ASCEND_RECORD = "ASCEND_RECORD"
+    PASSIVE = "PASSIVE"
+    RETURN = "RETURN"
+    DESCEND_MATCH = "DESCEND_MATCH"
+    RECOVERY_CLIMB = "RECOVERY_CLIMB"
+    HOLD_1M = "HOLD_1M"
+    FINAL_DESCENT = "FINAL_DESCENT"
+    LANDED = "LANDED"
+    FALLBACK = "FALLBACK"
+
+
+S = LandingState
+#: States in which the app has control of the vehicle.
+ACTIVE = frozenset({S.RETURN, S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FINAL_DESCENT})
+RTL_MODES = frozenset({FlightMode.RTL, FlightMode.AUTO_RTL, FlightMode.SMART_RTL})
+
+
+class Event(enum.Enum):
+    ARMED = "armed"
+    RESUMED = "resumed in flight with a stored teach"
+    DISARMED = "disarmed"
+    TEACH_DONE = "teach complete"
+    RTL_NEAR_HOME = "RTL brought the vehicle near home"
+    START_COMMAND = "start command"
+    NO_TEACH_AT_HOME = "RTL reached home but no teach is stored"
+    FIX_ACQUIRED = "visual fix acquired"
+    HOLD_HEIGHT_REACHED = "hold height reached"
+    CONSENSUS_LOST = "consensus lost"
+    FIX_REGAINED = "fix regained"
+    RECOVERY_EXHAUSTED = "recovery ceiling, time or attempts exhausted"
+    ALIGNED = "aligned with the hold keyframe"
+    TOUCHDOWN = "touchdown"
+    # faults: any active state -> FALLBACK
+    PILOT_OVERRIDE = "pilot changed mode"
+    CONTROL_REFUSED = "autopilot did not enter the guided mode"
+    STALE_SENSOR = "camera, rangefinder or telemetry stale too long"
+    FIX_TIMEOUT = "no fix for too long"
+    GEOFENCE = "left the geofence around the teach path"
+    LANDING_TIMEOUT = "landing took too long"
+    PIPELINE_ERROR = "pipeline error"
+    ABORT_COMMAND = "abort command"
+
+
+FAULTS = (Event.PILOT_OVERRIDE, Event.CONTROL_REFUSED, Event.STALE_SENSOR, Event.FIX_TIMEOUT, Event.GEOFENCE,
+          Event.LANDING_TIMEOUT, Event.PIPELINE_ERROR, Event.ABORT_COMMAND)
+
+
+class Action(enum.Enum):
+    NONE = "none"
+    TAKE_CONTROL = "take control"
+    RELEASE_FALLBACK = "release to the fallback mode"
+    RELEASE_TO_PILOT = "stop sending setpoints; the pilot's mode stays"
+    DISARM = "disarm"
+
+
+class Command(enum.Enum):
+    """Operator commands (GCS / MQTT)."""
+
+    START = "start"
+    ABORT = "abort"
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    state: LandingState
+    event: Event
+    guard: str
+    next: LandingState
+    action: Action
+
+
+def _rows() -> tuple[Row, ...]:
+    rows = [
+        Row(S.IDLE, Event.ARMED, "armed, no stored teach", S.ASCEND_RECORD, Action.NONE),
+        Row(S.IDLE, Event.RESUMED, "armed and in the air, stored teach loaded", S.PASSIVE, Action.NONE),
+        Row(S.ASCEND_RECORD, Event.TEACH_DONE, "top keyframe taken or climb ended", S.PASSIVE, Action.NONE),
+        Row(S.ASCEND_RECORD, Event.DISARMED, "disarmed before the teach ended", S.IDLE, Action.NONE),
+        Row(S.PASSIVE, Event.RTL_NEAR_HOME, "RTL mode or RTL item, near home, at landing height, slow", S.RETURN,
+            Action.TAKE_CONTROL),
+        Row(S.PASSIVE, Event.START_COMMAND, "operator start, teach loaded, near home", S.RETURN, Action.TAKE_CONTROL),
+        Row(S.PASSIVE, Event.NO_TEACH_AT_HOME, "RTL near home at landing height, no usable teach", S.FALLBACK,
+            Action.RELEASE_FALLBACK),
+        Row(S.PASSIVE, Event.DISARMED, "flight ended without a precision landing", S.IDLE, Action.NONE),
+        Row(S.RETURN, Event.FIX_ACQUIRED, "a fix passed the gate", S.DESCEND_MATCH, Action.NONE),
+        Row(S.DESCEND_MATCH, Event.HOLD_HEIGHT_REACHED, "height <= hold height", S.HOLD_1M, Action.NONE),
+        Row(S.DESCEND_MATCH, Event.CONSENSUS_LOST, "N frames without consensus, attempts left", S.RECOVERY_CLIMB,
+            Action.NONE),
+        Row(S.DESCEND_MATCH, Event.RECOVERY_EXHAUSTED, "N frames without consensus, no attempts left", S.FALLBACK,
+            Action.RELEASE_FALLBACK),
+        Row(S.RECOVERY_CLIMB, Event.FIX_REGAINED, "a fix passed the gate", S.DESCEND_MATCH, Action.NONE),
+        Row(S.RECOVERY_CLIMB, Event.RECOVERY_EXHAUSTED, "ceiling or recovery time reached", S.FALLBACK,
+            Action.RELEASE_FALLBACK),
+        Row(S.HOLD_1M, Event.CONSENSUS_LOST, "N frames without consensus, attempts left", S.RECOVERY_CLIMB,
+            Action.NONE),
+        Row(S.HOLD_1M, Event.RECOVERY_EXHAUSTED, "N frames without consensus, no attempts left", S.FALLBACK,
+            Action.RELEASE_FALLBACK),
+        Row(S.HOLD_1M, Event.ALIGNED, "error < threshold for N fresh fixes", S.FINAL_DESCENT, Action.NONE),
+        Row(S.FINAL_DESCENT, Event.TOUCHDOWN, "autopilot reports landed", S.LANDED, Action.DISARM),
+        Row(S.LANDED, Event.DISARMED, "disarmed", S.IDLE, Action.NONE),
+        Row(S.FALLBACK, Event.DISARMED, "disarmed", S.IDLE, Action.NONE),
+    ]
+    for s in sorted(ACTIVE, key=lambda x: x.value):
+        for e in FAULTS:
+            if s is S.FINAL_DESCENT and e is Event.FIX_TIMEOUT:
+                continue  # the final descent is allowed to be blind
+            act = Action.RELEASE_TO_PILOT if e is Event.PILOT_OVERRIDE else Action.RELEASE_FALLBACK
+            rows.append(Row(s, e, "any time", S.FALLBACK, act))
+    return tuple(rows)
+
+
+#: The transition table of DESIGN.md §6, one row per (state, event).
+TRANSITIONS: tuple[Row, ...] = _rows()
+_TABLE: dict[tuple[LandingState, Event], Row] = {(r.state, r.event): r for r in TRANSITIONS}
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """Everything the machine sees in one step. `now` is the step's clock (the newest frame's time
+    when a frame drives the step)."""
+
+    now: float
+    vehicle: VehicleState | None
+    range: Range | None = None
+    frame_t: float | None = None
+    vision: Fix | NoFix | None = None
+    vision_ekf_ne: tuple[float, float] | None = None  # autopilot position when the frame was taken
+    teach_done: bool = False
+    command: Command | None = None
+    fault: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    north: float
+    east: float
+    down: float
+    yaw_rate: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    t: float
+    prev: LandingState
+    next: LandingState
+    event: Event
+    action: Action
+    detail: str
+
+
+@dataclass(slots=True)
+class Outputs:
+    state: LandingState
+    setpoint: Setpoint | None = None
+    transition: Transition | None = None
+    messages: list[tuple[Severity, str]] = field(default_factory=list)
+    info: dict[str, float | str | None] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class VisionRequest:
+    """Which keyframes the app should try for the next frame, in order, and the predicted fix."""
+
+    keyframes: tuple[int, ...]  # positions in TeachSummary.keyframes
+    predicted: tuple[tuple[float, float] | None, ...]
+
+
+class LandingMachine:
+    """Pure precision-landing logic. Feed it `Inputs`; carry out what `Outputs` says."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.state = S.IDLE
+        self.entered_at = 0.0
+        self.teach: TeachSummary | None = None
+        self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
+                                  reject_limit=cfg.safety.gate_reject_limit)
+        self.pc = PositionController(cfg.control)
+        self.history: list[Transition] = []
+        self._reset_landing()
+        self._now = 0.0
+        self._height: float | None = None
+        self._ekf_ne: F64 | None = None
+
+    def _reset_landing(self) -> None:
+        self.takeover_at: float | None = None
+        self.guided_seen = False
+        self.bad_frames = 0
+        self.aligned_frames = 0
+        self.recovery_attempts = 0
+        self.stale_since: float | None = None
+        self.rtl_armed = False
+        self.last_gate: GateResult | None = None
+        self.last_vision_kf = -1
+        self.last_consensus = 0.0
+        self.fresh_fix = False
+        self.pc.reset()
+
+    # ---- configuration inputs -------------------------------------------------------------------
+    def set_teach(self, teach: TeachSummary | None) -> None:
+        """Attach the completed teach pass (None: no precision landing possible)."""
+        self.teach = teach if teach is not None and teach.keyframes else None
+
+    # ---- queries --------------------------------------------------------------------------------
+    def target(self) -> F64:
+        t = self.teach
+        return np.zeros(2) if t is None else np.array([t.target_n, t.target_e])
+
+    def position_estimate(self) -> F64 | None:
+        """Estimated position relative to the anchor (NED, m), or None before a fix."""
+        return None if self._ekf_ne is None else self.bias.position(self._ekf_ne)
+
+    def vision_request(self) -> VisionRequest | None:
+        """Keyframes to match the next frame against, or None when no vision is needed."""
+        if self.teach is None or self.state not in ACTIVE or self._height is None:
+            return None
+        h = self._height
+        if self.state is S.FINAL_DESCENT and (not self.cfg.control.visual_below_hold
+                                              or h < self.cfg.control.final_visual_min_m):
+            return None
+        kfs = self.teach.keyframes
+        k = self.teach.below(h)
+        order = [k] + [j for j in (k - 1, k + 1) if 0 <= j < len(kfs)]
+        pos = self.position_estimate()
+        fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
+        preds: list[tuple[float, float] | None] = []
+        for j in order:
+            if pos is None or fresh is not Judgement.FOUND:
+                preds.append(None)
+                continue
+            kf = kfs[j]
+            rel = rot_2d(-kf.yaw) @ (pos - np.array([kf.anchor_n, kf.anchor_e]))
+            preds.append((float(rel[0]), float(rel[1])))
+        return VisionRequest(tuple(order), tuple(preds))
+
+    # ---- the step ---------------------------------------------------------------------------------
+    def step(self, inp: Inputs) -> Outputs:
+        self._now = inp.now
+        v = inp.vehicle
+        if v is not None:
+            self._ekf_ne = np.array([v.position.north, v.position.east])
+            if inp.range is not None and inp.range.usable:
+                self._height = vertical_height(inp.range.metres, v.attitude.roll, v.attitude.pitch)
+        out = Outputs(state=self.state)
+        self.fresh_fix = False
+        if inp.vision is not None:
+            self._fold_vision(inp, out)
+        event, detail = self._faults(inp) if self.state in ACTIVE else (None, "")
+        if event is None:
+            event, detail = _HANDLERS[self.state](self, inp, out)
+        if event is not None:
+            self._switch(event, detail, inp.now, out)
+        out.state = self.state
+        if self.state not in ACTIVE:
+            out.setpoint = None
+        pos = self.position_estimate()
+        tgt = self.target()
+        out.info.update({
+            "state": self.state.value, "height_m": self._height,
+            "error_m": None if pos is None else float(np.hypot(*(tgt - pos))),
+            "judgement": self.bias.judgement(inp.now, self.cfg.safety.recently_lost_s,
+                                             self.cfg.safety.fix_timeout_s).value,
+            "consensus": self.last_consensus, "keyframe": self.last_vision_kf,
+        })
+        return out
+
+    def _switch(self, event: Event, detail: str, now: float, out: Outputs) -> None:
+        row = _TABLE.get((self.state, event))
+        if row is None:
+            return  # not an event this state reacts to
+        tr = Transition(now, self.state, row.next, event, row.action, detail)
+        self.state, self.entered_at = row.next, now
+        self.history.append(tr)
+        out.transition = tr
+        sev = Severity.WARNING if row.next is S.FALLBACK else Severity.INFO
+        text = f"PL {row.next.value}: {event.value}" + (f" ({detail})" if detail else "")
+        out.messages.append((sev, text))
+        if row.action is Action.TAKE_CONTROL:
+            self.takeover_at = now
+        if row.next is S.RECOVERY_CLIMB:
+            self.recovery_attempts += 1
+        if row.next in (S.DESCEND_MATCH, S.HOLD_1M):
+            self.bad_frames = 0
+            self.aligned_frames = 0
+        if row.next is S.IDLE:
+            self._reset_landing()
+
+    # ---- perception -------------------------------------------------------------------------------
+    def _fold_vision(self, inp: Inputs, out: Outputs) -> None:
+        res = inp.vision
+        self.fresh_fix = False
+        if res is None or self.teach is None:
+            return
+        self.last_vision_kf = res.keyframe
+        if isinstance(res, NoFix):
+            self.bad_frames += 1
+            self.last_consensus = res.consensus
+            return
+        self.bad_frames = 0
+        self.last_consensus = res.consensus
+        kf = next((k for k in self.teach.keyframes if k.index == res.keyframe), None)
+        ekf = inp.vision_ekf_ne if inp.vision_ekf_ne is not None else (
+            None if self._ekf_ne is None else (float(self._ekf_ne[0]), float(self._ekf_ne[1])))
+        if kf is None or ekf is None:
+            return
+        rel = rot_2d(kf.yaw) @ np.array([res.dx, res.dy])
+        visual = np.array([kf.anchor_n, kf.anchor_e]) + rel
+        cov = np.asarray(res.cov, dtype=float)
+        var = float(np.trace(cov[:2, :2]) / 2.0) if cov.shape[0] >= 2 and np.all(np.isfinite(cov)) else 1.0
+        floor = (0.005 + 0.004 * max(res.height_m, 0.0)) ** 2
+        self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
+        self.fresh_fix = self.last_gate.accepted
+        out.info["innovation_m"] = self.last_gate.innovation_m
+        out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
+
+    # ---- faults (any active state) -----------------------------------------------------------------
+    def _faults(self, inp: Inputs) -> tuple[Event | None, str]:
+        sf = self.cfg.safety
+        v, now = inp.vehicle, inp.now
+        if inp.command is Command.ABORT:
+            return Event.ABORT_COMMAND, ""
+        if inp.fault:
+            return Event.PIPELINE_ERROR, inp.fault
+        if v is not None:
+            if v.mode is FlightMode.GUIDED:
+                self.guided_seen = True
+            elif self.guided_seen:
+                return Event.PILOT_OVERRIDE, v.mode.value
+            elif self.takeover_at is not None and now - self.takeover_at > 3.0:
+                return Event.CONTROL_REFUSED, v.mode.value
+            if not v.armed:
+                return Event.PILOT_OVERRIDE, "disarmed"
+        if self.takeover_at is not None and now - self.takeover_at > sf.landing_timeout_s:
+            return Event.LANDING_TIMEOUT, f"{now - self.takeover_at:.0f} s"
+        stale = self._stale(inp)
+        if stale:
+            if self.stale_since is None:
+                self.stale_since = now
+            if now - self.stale_since > sf.stale_fallback_s:
+                return Event.STALE_SENSOR, stale
+        else:
+            self.stale_since = None
+        if self.state not in (S.FINAL_DESCENT, S.RECOVERY_CLIMB):
+            ref = self.bias.t_fix if self.bias.t_fix is not None and self.takeover_at is not None and \
+                self.bias.t_fix >= self.takeover_at else self.takeover_at
+            if ref is not None and now - ref > sf.fix_timeout_s + (5.0 if self.bias.t_fix is None else 0.0):
+                return Event.FIX_TIMEOUT, f"{now - ref:.1f} s"
+        if self.teach is not None and self._ekf_ne is not None:
+            d = min(float(np.hypot(k.north - self._ekf_ne[0], k.east - self._ekf_ne[1]))
+                    for k in self.teach.keyframes)
+            if d > sf.geofence_radius_m:
+                return Event.GEOFENCE, f"{d:.1f} m"
+        return None, ""
+
+    def _stale(self, inp: Inputs) -> str:
+        sf, now = self.cfg.safety, inp.now
+        if inp.vehicle is None or now - inp.vehicle.t > sf.telemetry_timeout_s:
+            return "telemetry"
+        if inp.range is None or not inp.range.usable or now - inp.range.t > sf.rangefinder_timeout_s:
+            return "rangefinder"
+        if self.state is not S.FINAL_DESCENT and (inp.frame_t is None or now - inp.frame_t > sf.camera_timeout_s):
+            return "camera"
+        return ""
+
+    # ---- per-state handlers -------------------------------------------------------------------------
+    def _hold_setpoint(self) -> Setpoint:
+        return Setpoint(0.0, 0.0, 0.0)
+
+    def _guide(self, inp: Inputs, down: float) -> Setpoint:
+        """PI on the visual position estimate; hover if it is unknown or the data is stale."""
+        pos = self.position_estimate()
+        if pos is None or self._height is None or self._stale(inp):
+            return self._hold_setpoint()
+        v = self.pc.update(inp.now, self.target() - pos, self._height)
+        return Setpoint(float(v[0]), float(v[1]), down)
+
+    def _idle(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        v = inp.vehicle
+        if v is None or not v.armed:
+            return None, ""
+        if self.teach is not None and v.in_air:
+            return Event.RESUMED, f"{len(self.teach.keyframes)} keyframes"
+        if self.teach is None:
+            return Event.ARMED, ""
+        return None, ""
+
+    def _ascend(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        v = inp.vehicle
+        if v is not None and not v.armed:
+            return Event.DISARMED, ""
+        if inp.teach_done:
+            n = 0 if self.teach is None else len(self.teach.keyframes)
+            if self.teach is not None and self.teach.learnability < self.cfg.teach.learnability_min:
+                out.messages.append((Severity.WARNING,
+                                     f"PL home hard to learn (score {self.teach.learnability:.2f}): "
+                                     "precision landing may fail"))
+            return Event.TEACH_DONE, f"{n} keyframes"
+        return None, ""
+
+    def _passive(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        v = inp.vehicle
+        if v is None:
+            return None, ""
+        if not v.armed:
+            return Event.DISARMED, ""
+        rtl = v.mode in RTL_MODES or v.mission_item_is_rtl
+        if rtl and not self.rtl_armed and self.teach is None:
+            self.rtl_armed = True
+            out.messages.append((Severity.WARNING, "PL no usable teach: the autopilot will land by itself"))
+        elif rtl and not self.rtl_armed:
+            self.rtl_armed = True
+            out.messages.append((Severity.INFO, "PL armed: waiting for RTL to reach home"))
+        home = v.home
+        hn, he = (home.north, home.east) if home is not None else (0.0, 0.0)
+        near = math.hypot(v.position.north - hn, v.position.east - he) < self.cfg.safety.takeover_radius_m
+        if inp.command is Command.START and near and self.teach is not None:
+            return Event.START_COMMAND, ""
+        if self.rtl_armed and rtl and near and self._height is not None:
+            h_ok = self._height <= self.cfg.control.landing_start_height_m + 1.5
+            slow = math.hypot(v.velocity.north, v.velocity.east) < 0.5
+            if h_ok and slow and v.in_air:
+                if self.teach is None:
+                    return Event.NO_TEACH_AT_HOME, ""
+                return Event.RTL_NEAR_HOME, f"{math.hypot(v.position.north - hn, v.position.east - he):.1f} m"
+        return None, ""
+
+    def _return(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        if self.fresh_fix_now():
+            return Event.FIX_ACQUIRED, f"kf {self.last_vision_kf}"
+        assert self.teach is not None
+        top = self.teach.keyframes[-1]
+        c = self.cfg.control
+        if self._ekf_ne is None or self._height is None or self._stale(inp):
+            out.setpoint = self._hold_setpoint()
+            return None, ""
+        err = np.array([top.north, top.east]) - self._ekf_ne
+        d = float(np.hypot(*err))
+        vel = err * min(1.0, c.return_speed_m_s / max(d, 1e-6)) if d > c.return_arrive_m else err * c.kp
+        down = height_hold(c.landing_start_height_m, self._height, c.height_kp, c.descent_speed_m_s)
+        out.setpoint = Setpoint(float(vel[0]), float(vel[1]), down)
+        return None, ""
+
+    def fresh_fix_now(self) -> bool:
+        """True when this step's frame gave a fix that passed the innovation gate."""
+        return self.fresh_fix
+
+    def _lost(self) -> tuple[Event | None, str]:
+        if self.bad_frames >= self.cfg.safety.recovery_frames:
+            if self.recovery_attempts < self.cfg.safety.recovery_max_attempts:
+                return Event.CONSENSUS_LOST, f"{self.bad_frames} frames"
+            return Event.RECOVERY_EXHAUSTED, f"{self.recovery_attempts} attempts used"
+        return None, ""
+
+    def _descend(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        c = self.cfg.control
+        ev = self._lost()
+        if ev[0] is not None:
+            return ev
+        if self._height is not None and self._height <= c.hold_height_m + 0.02:
+            return Event.HOLD_HEIGHT_REACHED, f"{self._height:.2f} m"
+        pos = self.position_estimate()
+        down = 0.0
+        if pos is not None and self._height is not None:
+            err = float(np.hypot(*(self.target() - pos)))
+            judged = self.bias.judgement(inp.now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
+            if judged is Judgement.FOUND and err < c.descent_cone * self._height + c.descent_cone_min_m:
+                down = c.descent_speed_m_s
+        out.setpoint = self._guide(inp, down)
+        return None, ""
+
+    def _recovery(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        sf = self.cfg.safety
+        if self.fresh_fix_now():
+            return Event.FIX_REGAINED, f"kf {self.last_vision_kf}"
+        if self._height is not None and self._height >= sf.recovery_ceiling_m:
+            return Event.RECOVERY_EXHAUSTED, f"ceiling {sf.recovery_ceiling_m:.0f} m"
+        if inp.now - self.entered_at > sf.recovery_timeout_s:
+            return Event.RECOVERY_EXHAUSTED, f"{sf.recovery_timeout_s:.0f} s"
+        sp = self._guide(inp, -sf.recovery_climb_m_s)
+        out.setpoint = sp if not self._stale(inp) else self._hold_setpoint()
+        return None, ""
+
+    def _hold(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        c = self.cfg.control
+        ev = self._lost()
+        if ev[0] is not None:
+            return ev
+        pos = self.position_estimate()
+        if self.fresh_fix_now() and pos is not None:
+            err = float(np.hypot(*(self.target() - pos)))
+            self.aligned_frames = self.aligned_frames + 1 if err < c.align_threshold_m else 0
+        if self.aligned_frames >= c.align_frames:
+            return Event.ALIGNED, f"{self.aligned_frames} frames"
+        down = 0.0 if self._height is None else height_hold(c.hold_height_m, self._height, c.height_kp,
+                                                             c.descent_speed_m_s)
+        out.setpoint = self._guide(inp, down)
+        return None, ""
+
+    def _final(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        v = inp.vehicle
+        if v is not None and not v.in_air:
+            return Event.TOUCHDOWN, ""
+        c = self.cfg.control
+        pos = self.position_estimate()
+        if pos is None or self._ekf_ne is None:
+            out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
+            return None, ""
+        h = self._height if self._height is not None else 0.0
+        vel = self.pc.update(inp.now, self.target() - pos, max(h, 0.0))
+        out.setpoint = Setpoint(float(vel[0]), float(vel[1]), c.final_descent_speed_m_s)
+        return None, ""
+
+    def _terminal(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
+        v = inp.vehicle
+        if v is not None and not v.armed:
+            return Event.DISARMED, ""
+        return None, ""
+
+
+_HANDLERS = {
+    S.IDLE: LandingMachine._idle,
+    S.ASCEND_RECORD: LandingMachine._ascend,
+    S.PASSIVE: LandingMachine._passive,
+    S.RETURN: LandingMachine._return,
+    S.DESCEND_MATCH: LandingMachine._descend,
+    S.RECOVERY_CLIMB: LandingMachine._recovery,
+    S.HOLD_1M: LandingMachine._hold,
+    S.FINAL_DESCENT: LandingMachine._final,
+    S.LANDED: LandingMachine._terminal,
+    S.FALLBACK: LandingMachine._terminal,
+}

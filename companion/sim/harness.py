@@ -1,0 +1,284 @@
+"""The built-in simulator as a set of adapters (vehicle, camera, rangefinder) plus a scripted pilot.
+
+`SimHarness` builds the world, the renderer and the simulated vehicle for a `Scenario`, flies the pilot's
+part (arm, takeoff path, fly out, RTL) and serves frames to the app either in lockstep (each frame
+advances simulated time by one camera period; deterministic and faster than real time) or in real time
+(physics and camera run on the wall clock, so the app's compute latency delays its commands as on the
+drone).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.geometry import r_world_body
+from companion.sim.render import Renderer, SensorEffects
+from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams
+from companion.sim.wind import GpsDrift, Wind
+from companion.sim.world import World
+from companion.types import FlightMode, Frame, Range
+from companion.vision.camera import CameraModel, load_camera
+
+
+@dataclass
+class Fault:
+    """A scripted fault: `kind` happens when the landing state is `state` (or at sim time `t`)."""
+
+    kind: str  # "camera_stall", "range_stall", "pilot_mode", "gust", "kill_app"
+    t: float | None = None
+    state: str | None = None
+    below_m: float | None = None  # and the vehicle is below this height
+    duration_s: float = 3.0
+    value: float = 0.0
+
+
+@dataclass
+class Scenario:
+    """One simulated flight. Everything random is derived from `seed`."""
+
+    seed: int = 0
+    world: str | None = None
+    ground: str | None = None
+    gsd_m_per_px: float | None = None
+    surface: str | None = None  # a texture file for World.from_surface
+    surface_gsd: float | None = None
+    wind_m_s: float = 3.0
+    gust_m_s: float = 5.0
+    wind_from_deg: float | None = None
+    offset_m: float | None = None  # GPS/EKF drift at landing; random 1-3 m if None
+    path: str = "diagonal"  # straight | diagonal | curved
+    lens: str = "fisheye"
+    climb_to_m: float = 10.0
+    fly_out_m: float | None = None  # random 20-50 m if None
+    rtl_alt_final_m: float = 8.0
+    effects: bool = True
+    faults: list[Fault] = field(default_factory=list)
+    time_limit_s: float = 400.0
+
+    def rng(self) -> np.random.Generator:
+        return np.random.default_rng(self.seed)
+
+
+def build_world(sc: Scenario) -> World:
+    if sc.world:
+        return World.from_file(sc.world)
+    if sc.ground:
+        return World.from_image(sc.ground, sc.gsd_m_per_px or 0.01, seed=sc.seed)
+    if sc.surface:
+        return World.from_surface(sc.surface, sc.surface_gsd or 0.002, seed=sc.seed)
+    return World.default()
+
+
+def takeoff_path(sc: Scenario) -> list[MissionItem]:
+    """The teach climb: straight up, diagonal (thesis Table 4.1 style) or curved, to climb_to_m."""
+    r = sc.rng()
+    top = sc.climb_to_m
+    if sc.path == "straight":
+        return [MissionItem(0.0, 0.0, top, 0.8)]
+    ang = r.uniform(0, 2 * math.pi)
+    if sc.path == "diagonal":
+        d = r.uniform(2.0, 4.0)
+        return [MissionItem(d * math.cos(ang), d * math.sin(ang), top, 0.8)]
+    if sc.path == "curved":
+        items = []
+        rad = r.uniform(1.5, 3.0)
+        for i in range(1, 9):
+            a = ang + i * math.pi / 8
+            items.append(MissionItem(rad * (math.cos(a) - math.cos(ang)), rad * (math.sin(a) - math.sin(ang)),
+                                     top * i / 8, 0.8))
+        return items
+    raise ValueError(f"unknown path {sc.path!r} (straight, diagonal, curved)")
+
+
+class SimHarness:
+    """World + vehicle + sensors for one scenario."""
+
+    def __init__(self, sc: Scenario, fps: float = 15.0, world: World | None = None,
+                 camera: CameraModel | None = None) -> None:
+        self.sc = sc
+        self.fps = fps
+        r = sc.rng()
+        self.world = world or build_world(sc)
+        self.camera = camera or load_camera(sc.lens)
+        self.renderer = Renderer(self.camera, self.world, None if sc.effects else SensorEffects.none(), seed=sc.seed)
+        wind_from = sc.wind_from_deg if sc.wind_from_deg is not None else float(r.uniform(0, 360))
+        offset = sc.offset_m if sc.offset_m is not None else float(r.uniform(1.0, 3.0))
+        self.fly_out = sc.fly_out_m if sc.fly_out_m is not None else float(r.uniform(20.0, 50.0))
+        self.fly_bearing = float(r.uniform(0, 2 * math.pi))
+        self.vehicle = SimVehicle(wind=Wind(sc.wind_m_s, sc.gust_m_s, wind_from, sc.seed),
+                                  drift=GpsDrift(offset, 45.0, sc.seed),
+                                  params=VehicleParams(rtl_alt_final_m=sc.rtl_alt_final_m, rtl_alt_m=sc.climb_to_m),
+                                  seed=sc.seed, start_yaw_deg=float(r.uniform(0, 360)),
+                                  ground_height=self.world.height_at)
+        self.seq = 0
+        self._wanted = True
+        self._range: Range | None = None
+        self._tick = asyncio.Event()
+        self.path: list[tuple[float, float, float, float]] = []  # t, north, east, height (truth)
+        self.app_state = "IDLE"
+        self.fault_log: list[str] = []
+        self._rng = np.random.default_rng(sc.seed + 31337)
+        self.render_ms: list[float] = []
+
+    # ---- the pilot ----------------------------------------------------------------------------------
+    def mission(self) -> list[MissionItem]:
+        items = takeoff_path(self.sc)
+        top = items[-1]
+        far = MissionItem(top.north + self.fly_out * math.cos(self.fly_bearing),
+                          top.east + self.fly_out * math.sin(self.fly_bearing), self.sc.climb_to_m, 5.0)
+        return [*items, far, MissionItem(rtl=True)]
+
+    def pilot(self) -> None:
+        v = self.vehicle
+        if not v.armed and v.arm_t is None and v.t >= 1.0:
+            v.arm()
+        if v.armed and v.mission_index < 0 and v.arm_t is not None and v.t >= v.arm_t + 1.0:
+            v.start_mission(self.mission())
+
+    def _active_faults(self) -> list[Fault]:
+        out = []
+        h = self.vehicle.height_above_ground()
+        for f in self.sc.faults:
+            if f.t is not None and not (f.t <= self.vehicle.t < f.t + f.duration_s):
+                continue
+            if f.state is not None:
+                key = f"armed:{id(f)}"
+                if not hasattr(self, key):
+                    if self.app_state != f.state or (f.below_m is not None and h > f.below_m):
+                        continue
+                    setattr(self, key, self.vehicle.t)
+                if self.vehicle.t > getattr(self, key) + f.duration_s:
+                    continue
+            out.append(f)
+        return out
+
+    def _apply_faults(self) -> set[str]:
+        kinds = set()
+        for f in self._active_faults():
+            kinds.add(f.kind)
+            tag = f"{f.kind}@{self.vehicle.t:.1f}"
+            if f.kind == "pilot_mode" and self.vehicle.mode is FlightMode.GUIDED:
+                self.vehicle.set_mode(FlightMode.LOITER)
+                self.fault_log.append(tag)
+            elif f.kind == "gust":
+                self.vehicle.vel[:2] += np.array([math.cos(f.value), math.sin(f.value)]) * 4.0 / self.fps
+                if tag not in self.fault_log[-1:]:
+                    self.fault_log.append(tag)
+        return kinds
+
+    # ---- sensors ----------------------------------------------------------------------------------------
+    def _measure_range(self) -> Range:
+        v = self.vehicle
+        d = r_world_body(v.roll, v.pitch, v.yaw)[:, 2]
+        if d[2] < 0.2:
+            return Range(v.t, math.nan, False)
+        s = v.height_above_ground() / d[2]
+        for _ in range(3):  # follow the beam onto raised or sunken ground
+            hit = v.pos + s * d
+            s = float((-v.pos[2] - self.world.height_at(hit[0], hit[1])) / d[2])
+        s += float(self._rng.normal(0.0, 0.005 + 0.002 * s))
+        ok = 0.1 <= s <= 40.0 and math.isfinite(s)
+        return Range(v.t, s if ok else math.nan, ok)
+
+    async def ranges(self) -> AsyncIterator[Range]:
+        while True:
+            await self._tick.wait()
+            self._tick.clear()
+            if self._range is not None:
+                yield self._range
+
+    def want_images(self, wanted: bool) -> None:
+        self._wanted = wanted
+
+    def _render(self) -> Frame:
+        v = self.vehicle
+        t0 = time.perf_counter()
+        img = self.renderer.render(v.pos, v.roll, v.pitch, v.yaw, body_rates=(float(v.rates[0]), float(v.rates[1]),
+                                                                             float(v.rates[2])), t=v.t)
+        self.render_ms.append((time.perf_counter() - t0) * 1000)
+        self.seq += 1
+        return Frame(v.t, img, self.seq)
+
+    def advance(self) -> set[str]:
+        """One camera period of simulated time; returns the faults active now."""
+        self.pilot()
+        kinds = self._apply_faults()
+        self.vehicle.advance(1.0 / self.fps)
+        v = self.vehicle
+        self.path.append((v.t, float(v.pos[0]), float(v.pos[1]), v.height_above_ground()))
+        if "range_stall" not in kinds:
+            self._range = self._measure_range()
+            self._tick.set()
+        return kinds
+
+    # ---- lockstep FrameSource -------------------------------------------------------------------------------
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        kinds = self.advance()
+        if "camera_stall" in kinds or not self._wanted:
+            return None
+        return self._render()
+
+    async def close(self) -> None:
+        return None
+
+    def takeoff_point(self) -> np.ndarray:
+        tp = self.vehicle.takeoff_truth
+        return np.zeros(2) if tp is None else tp[:2].copy()
+
+    def landing_error(self) -> float | None:
+        td = self.vehicle.touchdown
+        if td is None or self.vehicle.in_air:
+            return None
+        return float(np.hypot(*(td.position[:2] - self.takeoff_point())))
+
+
+class RealtimeSim:
+    """Real-time FrameSource: physics and camera on the wall clock in a background task."""
+
+    def __init__(self, harness: SimHarness) -> None:
+        self.h = harness
+        self._frame: Frame | None = None
+        self._new = asyncio.Event()
+        self._wanted = True
+
+    def want_images(self, wanted: bool) -> None:
+        self._wanted = wanted
+
+    async def run(self) -> None:
+        period = 1.0 / self.h.fps
+        nxt = time.monotonic()
+        while True:
+            kinds = self.h.advance()
+            if "camera_stall" not in kinds and self._wanted:
+                self._frame = await asyncio.to_thread(self.h._render)
+                self._new.set()
+            nxt += period
+            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._new.wait()
+        except TimeoutError:
+            return None
+        self._new.clear()
+        return self._frame
+
+
+def baseline_error(sc: Scenario, world: World, camera: CameraModel, fps: float = 15.0) -> float:
+    """Plain RTL in the same conditions: the autopilot lands on its believed home. Physics only."""
+    base = Scenario(**{**sc.__dict__, "rtl_alt_final_m": 0.0, "faults": []})
+    h = SimHarness(base, fps, world=world, camera=camera)
+    while h.vehicle.t < base.time_limit_s:
+        h.advance()
+        if h.vehicle.arm_t is not None and not h.vehicle.armed:
+            break
+    err = h.landing_error()
+    return math.nan if err is None else err

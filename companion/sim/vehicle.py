@@ -1,0 +1,347 @@
+"""Simulated multirotor: the Vehicle port of DESIGN.md §3, with ArduCopter-like modes.
+
+Translational dynamics: the autopilot's velocity loop (PI on its own velocity estimate, with an
+acceleration limit) commands an acceleration; roll/pitch follow it with a first-order lag; the tilt
+produces the horizontal acceleration, and linear drag couples the airframe to the wind. The autopilot
+navigates on its estimate, which carries a drifting GPS error (GpsDrift), so its RTL lands where it
+*believes* home is. GUIDED accepts velocity setpoints and stops the vehicle 3 s after the last one, as
+ArduCopter's GUID_TIMEOUT does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.geometry import r_world_body
+from companion.ports import VehicleError
+from companion.sim.wind import GpsDrift, Wind
+from companion.types import Attitude, FlightMode, Ned, Severity, VehicleState
+
+F64 = NDArray[np.float64]
+G = 9.80665
+
+
+@dataclass
+class VehicleParams:
+    """Airframe and autopilot constants of the simulated vehicle."""
+
+    drag_per_s: float = 0.3  # linear drag: acceleration per m/s of air-relative speed
+    accel_max_m_s2: float = 5.0
+    vel_kp: float = 2.5
+    vel_ki: float = 1.0
+    tilt_tau_s: float = 0.08
+    tilt_max_rad: float = math.radians(35.0)
+    climb_tau_s: float = 0.25
+    yaw_tau_s: float = 0.3
+    pos_kp: float = 1.0
+    wpnav_speed_m_s: float = 5.0
+    wpnav_speed_up_m_s: float = 1.0
+    land_speed_m_s: float = 0.5
+    rtl_alt_m: float = 12.0
+    rtl_alt_final_m: float = 0.0  # 0: RTL lands (plain RTL); > 0: RTL descends to it and loiters
+    guided_timeout_s: float = 3.0
+    gear_height_m: float = 0.2  # camera height above ground when standing
+    imu_noise_rad: float = math.radians(0.15)
+    yaw_bias_rad: float = math.radians(1.0)
+    baro_offset_m: float = 0.1
+
+
+@dataclass
+class MissionItem:
+    """AUTO mission item: fly to (north, east, height above home) in the autopilot's frame, or RTL."""
+
+    north: float = 0.0
+    east: float = 0.0
+    height_m: float = 0.0
+    speed_m_s: float = 1.0
+    rtl: bool = False
+
+
+@dataclass
+class Truth:
+    t: float
+    position: F64  # NED, camera centre
+    velocity: F64
+    roll: float
+    pitch: float
+    yaw: float
+    rates: F64  # p, q, r (rad/s)
+    in_air: bool
+
+
+@dataclass
+class SimLog:
+    texts: list[tuple[float, int, str]] = field(default_factory=list)
+    modes: list[tuple[float, str]] = field(default_factory=list)
+
+
+class SimVehicle:
+    """Vehicle port on the built-in simulator. `advance(dt)` moves simulated time forward."""
+
+    def __init__(self, *, wind: Wind, drift: GpsDrift, params: VehicleParams | None = None, seed: int = 0,
+                 start_ne: tuple[float, float] = (0.0, 0.0), start_yaw_deg: float = 0.0,
+                 ground_height: Callable[[float, float], float] | None = None) -> None:
+        self.p = params or VehicleParams()
+        self.wind, self.drift = wind, drift
+        self.rng = np.random.default_rng(seed + 104729)
+        self.ground_height = ground_height or (lambda n, e: 0.0)
+        g0 = self.ground_height(*start_ne)
+        self.t = 0.0
+        self.pos = np.array([start_ne[0], start_ne[1], -(g0 + self.p.gear_height_m)])
+        self.vel = np.zeros(3)
+        self.roll = self.pitch = 0.0
+        self.yaw = math.radians(start_yaw_deg)
+        self.rates = np.zeros(3)
+        self.in_air = False
+        self.armed = False
+        self.mode = FlightMode.LOITER
+        self.arm_t: float | None = None
+        self.home_est: F64 | None = None
+        self.takeoff_truth: F64 | None = None
+        self.vel_int = np.zeros(2)
+        self.cmd_vel = np.zeros(3)
+        self.cmd_yaw_rate = 0.0
+        self.guided_t = -1e9
+        self.mission: list[MissionItem] = []
+        self.mission_index = -1
+        self.rtl_phase = ""
+        self.hold_target: F64 | None = None
+        self.touchdown: Truth | None = None
+        self.log = SimLog()
+        self.link_up = True
+        self._event = asyncio.Event()
+        self._imu_noise = np.zeros(3)
+
+    # ---- estimates ------------------------------------------------------------------------------------
+    def _est_err(self) -> F64:
+        if self.arm_t is None:
+            return np.zeros(3)
+        e = self.drift.error(self.t - self.arm_t)
+        return np.array([e[0], e[1], self.p.baro_offset_m])
+
+    def est_position(self) -> F64:
+        return self.pos + self._est_err()
+
+    def truth(self) -> Truth:
+        return Truth(self.t, self.pos.copy(), self.vel.copy(), self.roll, self.pitch, self.yaw, self.rates.copy(),
+                     self.in_air)
+
+    def height_above_ground(self) -> float:
+        return float(-self.pos[2] - self.ground_height(self.pos[0], self.pos[1]))
+
+    # ---- Vehicle port -------------------------------------------------------------------------------
+    async def connect(self) -> None:
+        if not self.link_up:
+            raise VehicleError("simulated link down")
+
+    def state(self) -> VehicleState | None:
+        if not self.link_up:
+            return None
+        est = self.est_position()
+        n = self._imu_noise
+        att = Attitude(self.t, self.roll + n[0], self.pitch + n[1], self.yaw + self.p.yaw_bias_rad + n[2],
+                       float(self.rates[0]), float(self.rates[1]), float(self.rates[2]))
+        home = None if self.home_est is None else Ned(self.t, *self.home_est)
+        rtl_item = 0 <= self.mission_index < len(self.mission) and self.mission[self.mission_index].rtl
+        return VehicleState(self.t, self.armed, self.in_air, self.mode, Ned(self.t, *est), Ned(self.t, *self.vel),
+                            att, home, self.mission_index, rtl_item)
+
+    async def states(self) -> AsyncIterator[VehicleState]:
+        while True:
+            await self._event.wait()
+            self._event.clear()
+            s = self.state()
+            if s is not None:
+                yield s
+
+    async def take_control(self) -> None:
+        self._require_link()
+        if not self.armed:
+            raise VehicleError("not armed")
+        self.set_mode(FlightMode.GUIDED)
+
+    async def send_velocity(self, north: float, east: float, down: float, yaw_rate: float) -> None:
+        self._require_link()
+        if not all(math.isfinite(x) for x in (north, east, down, yaw_rate)):
+            raise VehicleError("non-finite setpoint")
+        if self.mode is FlightMode.GUIDED:
+            self.cmd_vel = np.array([north, east, down])
+            self.cmd_yaw_rate = yaw_rate
+            self.guided_t = self.t
+
+    async def release_control(self, mode: FlightMode | None) -> None:
+        self._require_link()
+        if mode is not None:
+            self.set_mode(mode)
+
+    async def land(self) -> None:
+        self._require_link()
+        self.set_mode(FlightMode.LAND)
+
+    async def disarm(self) -> None:
+        self._require_link()
+        if self.in_air:
+            raise VehicleError("refusing to disarm in the air")
+        self.armed = False
+
+    async def status_text(self, text: str, severity: Severity = Severity.INFO) -> None:
+        self.log.texts.append((self.t, int(severity), text))
+
+    async def close(self) -> None:
+        return None
+
+    def _require_link(self) -> None:
+        if not self.link_up:
+            raise VehicleError("simulated link down")
+
+    # ---- pilot / mission side (what the autopilot and its pilot do) ----------------------------------
+    def arm(self) -> None:
+        self.armed = True
+        self.arm_t = self.t
+        self.home_est = self.est_position()
+        self.takeoff_truth = self.pos.copy()
+
+    def set_mode(self, mode: FlightMode) -> None:
+        if mode is not self.mode:
+            self.log.modes.append((self.t, mode.value))
+        self.mode = mode
+        self.hold_target = self.est_position()
+        self.vel_int[:] = 0.0 if mode is FlightMode.LAND else self.vel_int
+        if mode in (FlightMode.RTL, FlightMode.AUTO_RTL):
+            self.rtl_phase = "climb"
+        if mode is FlightMode.GUIDED:
+            self.guided_t = self.t
+            self.cmd_vel = np.zeros(3)
+
+    def start_mission(self, items: list[MissionItem]) -> None:
+        self.mission = list(items)
+        self.mission_index = 0
+        self.set_mode(FlightMode.AUTO)
+
+    # ---- physics --------------------------------------------------------------------------------------
+    def _goto(self, target: F64, speed: float, speed_up: float | None = None) -> F64:
+        """Velocity command toward `target` (NED, estimate frame), speed-limited with a slow-down."""
+        err = target - self.est_position()
+        vh = err[:2] * self.p.pos_kp
+        sh = float(np.hypot(*vh))
+        if sh > speed:
+            vh *= speed / sh
+        vz = float(np.clip(err[2] * self.p.pos_kp, -(speed_up or speed), speed_up or speed))
+        return np.array([vh[0], vh[1], vz])
+
+    def _mode_command(self) -> F64:
+        p = self.p
+        assert self.home_est is not None or not self.armed
+        home = self.home_est if self.home_est is not None else self.est_position()
+        m = self.mode
+        if m is FlightMode.GUIDED:
+            if self.t - self.guided_t > p.guided_timeout_s:
+                return np.zeros(3)
+            return self.cmd_vel.copy()
+        if m is FlightMode.AUTO and 0 <= self.mission_index < len(self.mission):
+            it = self.mission[self.mission_index]
+            if it.rtl:
+                self.set_mode(FlightMode.RTL)
+                return self._mode_command()
+            tgt = home + np.array([it.north, it.east, -it.height_m])
+            if float(np.linalg.norm(tgt - self.est_position())) < 0.3:
+                self.mission_index += 1
+            return self._goto(tgt, it.speed_m_s, min(it.speed_m_s, p.wpnav_speed_up_m_s))
+        if m in (FlightMode.RTL, FlightMode.AUTO_RTL, FlightMode.SMART_RTL):
+            est = self.est_position()
+            alt = -(est[2] - home[2])
+            if self.rtl_phase == "climb":
+                target_alt = max(p.rtl_alt_m, alt)
+                if alt >= p.rtl_alt_m - 0.3 or alt >= target_alt - 0.3:
+                    self.rtl_phase = "return"
+                return np.array([0.0, 0.0, -p.wpnav_speed_up_m_s * 2])
+            if self.rtl_phase == "return":
+                tgt = np.array([home[0], home[1], est[2]])
+                if float(np.hypot(*(tgt[:2] - est[:2]))) < 0.5:
+                    self.rtl_phase = "descend"
+                return self._goto(tgt, p.wpnav_speed_m_s)
+            if self.rtl_phase == "descend":
+                final = p.rtl_alt_final_m
+                if final <= 0.0:
+                    self.set_mode(FlightMode.LAND)
+                    return self._mode_command()
+                tgt = np.array([home[0], home[1], home[2] - final])
+                return self._goto(tgt, p.wpnav_speed_m_s, 1.0)
+        if m is FlightMode.LAND:
+            tgt = self.hold_target if self.hold_target is not None else self.est_position()
+            v = self._goto(np.array([tgt[0], tgt[1], self.est_position()[2]]), 1.0)
+            v[2] = p.land_speed_m_s
+            return v
+        # LOITER / BRAKE / anything else: hold position
+        tgt = self.hold_target if self.hold_target is not None else self.est_position()
+        return self._goto(tgt, p.wpnav_speed_m_s)
+
+    def advance(self, dt: float, substep: float = 0.01) -> None:
+        """Move simulated time forward by `dt` seconds."""
+        n = max(1, math.ceil(dt / substep - 1e-9))
+        h = dt / n
+        for _ in range(n):
+            self._step(h)
+        self._imu_noise = self.rng.normal(0.0, self.p.imu_noise_rad, 3)
+        self._event.set()
+
+    def _step(self, dt: float) -> None:
+        p = self.p
+        self.t += dt
+        if not self.armed:
+            self.vel[:] = 0.0
+            return
+        cmd = self._mode_command()
+        if not self.in_air and cmd[2] >= -0.05:
+            self.vel[:] = 0.0
+            self.roll = self.pitch = 0.0
+            self.rates[:] = 0.0
+            if self.mode is FlightMode.LAND:
+                self.armed = False  # ArduCopter disarms after landing in LAND
+            return
+        # horizontal velocity loop on the estimate (estimate velocity ~ true velocity)
+        err = cmd[:2] - self.vel[:2]
+        self.vel_int = np.clip(self.vel_int + p.vel_ki * err * dt, -4.0, 4.0)
+        acc_cmd = p.vel_kp * err + self.vel_int
+        a = float(np.hypot(*acc_cmd))
+        if a > p.accel_max_m_s2:
+            acc_cmd *= p.accel_max_m_s2 / a
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        a_fwd = c * acc_cmd[0] + s * acc_cmd[1]
+        a_right = -s * acc_cmd[0] + c * acc_cmd[1]
+        pitch_d = float(np.clip(math.atan2(-a_fwd, G), -p.tilt_max_rad, p.tilt_max_rad))
+        roll_d = float(np.clip(math.atan2(a_right * math.cos(pitch_d), G), -p.tilt_max_rad, p.tilt_max_rad))
+        k = min(1.0, dt / p.tilt_tau_s)
+        new_roll = self.roll + (roll_d - self.roll) * k
+        new_pitch = self.pitch + (pitch_d - self.pitch) * k
+        yaw_rate = self.cmd_yaw_rate if self.mode is FlightMode.GUIDED and \
+            self.t - self.guided_t <= p.guided_timeout_s else 0.0
+        new_yaw = self.yaw + yaw_rate * dt
+        self.rates = np.array([(new_roll - self.roll) / dt, (new_pitch - self.pitch) / dt, yaw_rate])
+        self.roll, self.pitch, self.yaw = new_roll, new_pitch, new_yaw
+        # acceleration the tilt produces, plus drag against the air
+        thrust_dir = r_world_body(self.roll, self.pitch, self.yaw)[:, 2]
+        thrust = G / max(math.cos(self.roll) * math.cos(self.pitch), 0.5)
+        acc = -thrust * thrust_dir[:2]
+        air = self.vel[:2] - self.wind.velocity(self.t)
+        acc = acc - p.drag_per_s * air
+        self.vel[:2] += acc * dt
+        # vertical: first-order tracking of the climb command
+        self.vel[2] += (cmd[2] - self.vel[2]) * min(1.0, dt / p.climb_tau_s)
+        self.pos += self.vel * dt
+        gh = self.ground_height(self.pos[0], self.pos[1]) + p.gear_height_m
+        if -self.pos[2] <= gh:
+            self.pos[2] = -gh
+            if self.in_air and self.vel[2] > -0.05:
+                self.in_air = False
+                self.touchdown = self.truth()
+                self.vel[:] = 0.0
+        elif -self.pos[2] > gh + 0.05:
+            self.in_air = True
+            self.touchdown = None

@@ -1,0 +1,189 @@
+"""Crash-safe persistent keyframe store (SQLite in WAL mode).
+
+Every keyframe is committed the moment it is taken, so a companion restart mid-flight loses nothing.
+Loading validates everything — schema version, camera calibration hash, per-keyframe checksums, array
+shapes and finiteness — and refuses a corrupt or foreign store with a StoreError naming the problem.
+This is the one core module that touches the disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.ports import CompanionError
+from companion.teach.model import KeyframeInfo
+
+STORE_SCHEMA = 1
+_INFO_FIELDS = ("index", "height_m", "roll", "pitch", "yaw", "north", "east", "down", "t")
+
+
+class StoreError(CompanionError):
+    """The keyframe store is missing, corrupt, from another camera, or from a newer version."""
+
+
+@dataclass(frozen=True)
+class StoredKeyframe:
+    """A keyframe with its image and features, exactly as recorded."""
+
+    info: KeyframeInfo
+    image: NDArray[np.uint8]
+    px: NDArray[np.float32]  # (N,2) keypoints in the virtual pinhole image
+    rays: NDArray[np.float32]  # (N,3) unit rays, camera frame
+    ground: NDArray[np.float64]  # (N,2) ground points in the keyframe's level heading frame
+    descriptors: NDArray[np.uint8]  # (N,32) ORB descriptors
+
+
+def _checksum(info_json: str, blobs: list[bytes]) -> str:
+    h = hashlib.sha256(info_json.encode())
+    for b in blobs:
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+    return h.hexdigest()
+
+
+class KeyframeStore:
+    """One teach pass (one flight) in one SQLite file."""
+
+    def __init__(self, path: str | Path, conn: sqlite3.Connection) -> None:
+        self.path = Path(path)
+        self._conn = conn
+
+    # ---- opening ------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, calibration_hash: str, flight_id: str, vision_hash: str = "") -> KeyframeStore:
+        """Start a new store (an existing file at `path` is replaced atomically only once the new one exists)."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_suffix(p.suffix + ".new")
+        for f in (tmp, Path(str(tmp) + "-wal"), Path(str(tmp) + "-shm")):
+            f.unlink(missing_ok=True)
+        conn = sqlite3.connect(tmp, isolation_level=None)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        conn.execute("CREATE TABLE keyframes (idx INTEGER PRIMARY KEY, info TEXT NOT NULL, image BLOB NOT NULL,"
+                     " px BLOB NOT NULL, rays BLOB NOT NULL, ground BLOB NOT NULL, desc BLOB NOT NULL,"
+                     " checksum TEXT NOT NULL)")
+        meta = {"schema_version": str(STORE_SCHEMA), "calibration_hash": calibration_hash,
+                "vision_hash": vision_hash, "flight_id": flight_id, "complete": "0", "landing_active": "0"}
+        conn.executemany("INSERT INTO meta VALUES (?, ?)", list(meta.items()))
+        conn.close()
+        for suffix in ("-wal", "-shm"):
+            Path(str(p) + suffix).unlink(missing_ok=True)
+        tmp.replace(p)
+        return cls.open(p, calibration_hash)
+
+    @classmethod
+    def open(cls, path: str | Path, calibration_hash: str | None = None) -> KeyframeStore:
+        """Open an existing store, checking its version and (when given) its camera calibration."""
+        p = Path(path)
+        if not p.is_file():
+            raise StoreError(f"{p}: no keyframe store")
+        try:
+            conn = sqlite3.connect(p, isolation_level=None)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            rows = dict(conn.execute("SELECT key, value FROM meta").fetchall())
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{p}: not a keyframe store ({e})") from None
+        try:
+            version = int(rows.get("schema_version", "-1"))
+        except ValueError:
+            version = -1
+        if version < 1:
+            conn.close()
+            raise StoreError(f"{p}: missing or invalid schema_version")
+        if version > STORE_SCHEMA:
+            conn.close()
+            raise StoreError(f"{p}: schema_version {version} is newer than this software ({STORE_SCHEMA})")
+        if calibration_hash is not None and rows.get("calibration_hash") != calibration_hash:
+            conn.close()
+            raise StoreError(f"{p}: recorded with another camera calibration "
+                             f"({rows.get('calibration_hash', '?')[:12]} != {calibration_hash[:12]})")
+        return cls(p, conn)
+
+    def close(self) -> None:
+        self._conn.close()
+
+    # ---- meta ---------------------------------------------------------------------------------------
+    def meta(self, key: str) -> str | None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return None if row is None else str(row[0])
+
+    def set_meta(self, key: str, value: str) -> None:
+        self._conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    @property
+    def complete(self) -> bool:
+        return self.meta("complete") == "1"
+
+    # ---- keyframes ----------------------------------------------------------------------------------
+    def add(self, kf: StoredKeyframe) -> None:
+        """Persist one keyframe durably (one transaction, fsynced by SQLite)."""
+        ok, png = cv2.imencode(".png", kf.image)
+        if not ok:
+            raise StoreError(f"keyframe {kf.info.index}: image could not be encoded")
+        info_json = json.dumps({f: getattr(kf.info, f) for f in _INFO_FIELDS}
+                               | {"anchor_n": kf.info.anchor_n, "anchor_e": kf.info.anchor_e,
+                                  "chained": kf.info.chained}, sort_keys=True)
+        blobs = [png.tobytes(), np.ascontiguousarray(kf.px, np.float32).tobytes(),
+                 np.ascontiguousarray(kf.rays, np.float32).tobytes(),
+                 np.ascontiguousarray(kf.ground, np.float64).tobytes(),
+                 np.ascontiguousarray(kf.descriptors, np.uint8).tobytes()]
+        self._conn.execute("INSERT OR REPLACE INTO keyframes VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                           (kf.info.index, info_json, *blobs, _checksum(info_json, blobs)))
+
+    def update_anchor(self, index: int, anchor_n: float, anchor_e: float, chained: bool) -> None:
+        """Record a keyframe's chained offset from the ground anchor (recomputes its checksum)."""
+        kfs = {k.info.index: k for k in self.load()}
+        if index not in kfs:
+            raise StoreError(f"keyframe {index} not in the store")
+        k = kfs[index]
+        self.add(replace(k, info=replace(k.info, anchor_n=anchor_n, anchor_e=anchor_e, chained=chained)))
+
+    def load(self) -> list[StoredKeyframe]:
+        """All keyframes, validated, sorted by height. Raises StoreError on any inconsistency."""
+        try:
+            rows = self._conn.execute("SELECT idx, info, image, px, rays, ground, desc, checksum FROM keyframes"
+                                      " ORDER BY idx").fetchall()
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{self.path}: keyframe table unreadable ({e})") from None
+        out = []
+        for idx, info_json, image, px, rays, ground, desc, checksum in rows:
+            where = f"{self.path}: keyframe {idx}"
+            blobs = [bytes(image), bytes(px), bytes(rays), bytes(ground), bytes(desc)]
+            if _checksum(info_json, blobs) != checksum:
+                raise StoreError(f"{where}: checksum mismatch (corrupt store)")
+            try:
+                d = json.loads(info_json)
+                info = KeyframeInfo(**{f: d[f] for f in _INFO_FIELDS}, anchor_n=d["anchor_n"],
+                                    anchor_e=d["anchor_e"], chained=bool(d["chained"]))
+            except (KeyError, TypeError, ValueError) as e:
+                raise StoreError(f"{where}: bad metadata ({e})") from None
+            vals = [getattr(info, f) for f in _INFO_FIELDS] + [info.anchor_n, info.anchor_e]
+            if not all(np.isfinite(float(v)) for v in vals) or info.index != idx or info.height_m < 0:
+                raise StoreError(f"{where}: non-finite or inconsistent metadata")
+            img = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_UNCHANGED)
+            if img is None or img.ndim != 2 or img.dtype != np.uint8:
+                raise StoreError(f"{where}: image undecodable")
+            pxa = np.frombuffer(blobs[1], np.float32)
+            n = pxa.size // 2
+            raysa = np.frombuffer(blobs[2], np.float32)
+            grounda = np.frombuffer(blobs[3], np.float64)
+            desca = np.frombuffer(blobs[4], np.uint8)
+            if pxa.size != 2 * n or raysa.size != 3 * n or grounda.size != 2 * n or desca.size != 32 * n:
+                raise StoreError(f"{where}: feature arrays have inconsistent sizes")
+            if not (np.all(np.isfinite(pxa)) and np.all(np.isfinite(raysa)) and np.all(np.isfinite(grounda))):
+                raise StoreError(f"{where}: non-finite feature coordinates")
+            out.append(StoredKeyframe(info, np.asarray(img, dtype=np.uint8), pxa.reshape(n, 2).copy(), raysa.reshape(n, 3).copy(),
+                                      grounda.reshape(n, 2).copy(), desca.reshape(n, 32).copy()))
+        out.sort(key=lambda k: (k.info.height_m, k.info.index))
+        return out

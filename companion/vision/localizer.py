@@ -1,0 +1,316 @@
+"""Metric position and yaw of a live frame relative to a recorded keyframe (thesis §3.3).
+
+Pipeline per live frame: undistort the fisheye image to a virtual pinhole image (precomputed
+remap), ORB keypoints and descriptors, Hamming matching against the keyframe's stored descriptors,
+ground projection of both point sets with the measured roll, pitch and height, and a 2-D rigid
+RANSAC fit. The answer is a `Fix` with its consensus and covariance, or a `NoFix` that says why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import VisionConfig
+from companion.geometry import wrap_pi
+from companion.types import Attitude, Fix, Frame, NoFix, NoFixReason
+from companion.vision.camera import CameraModel
+from companion.vision.features import Matches, OrbExtractor, match_descriptors, prediction_gate
+from companion.vision.ground import ground_points
+from companion.vision.rigid import RigidFit, ransac_rigid
+from companion.vision.undistort import Undistorter
+
+#: Attitudes tilted further than this are refused (the flat-ground projection is meaningless).
+MAX_TILT_RAD = math.radians(60.0)
+#: Grey level counted as saturated.
+SATURATED = 250
+
+
+@dataclass(frozen=True)
+class GroundFeatures:
+    """What a keyframe stores: its features, computed once when it is recorded.
+
+    px: (N, 2) keypoints in the virtual pinhole image; rays: (N, 3) unit rays in the camera
+    frame; ground: (N, 2) ground points (m) in the image's level heading frame (x forward,
+    y right, origin at the nadir point); descriptors: (N, 32) ORB. height_m is the vertical height
+    above ground, roll and pitch (rad) the attitude the ground points were computed with.
+    """
+
+    px: NDArray[np.float32]
+    rays: NDArray[np.float32]
+    ground: NDArray[np.float64]
+    descriptors: NDArray[np.uint8]
+    height_m: float
+    roll: float
+    pitch: float
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the arrays (bytes)."""
+        return int(self.px.nbytes + self.rays.nbytes + self.ground.nbytes + self.descriptors.nbytes)
+
+    def __len__(self) -> int:
+        return int(self.descriptors.shape[0])
+
+
+@dataclass(frozen=True)
+class _Live:
+    """A live frame reduced to what matching needs."""
+
+    ground: NDArray[np.float64]
+    descriptors: NDArray[np.uint8]
+    n_features: int
+
+
+def _attitude_problem(roll: float, pitch: float) -> str:
+    if not (math.isfinite(roll) and math.isfinite(pitch)):
+        return "roll or pitch is not finite"
+    c = math.cos(roll) * math.cos(pitch)
+    if c <= math.cos(MAX_TILT_RAD):
+        return f"tilt {math.degrees(math.acos(max(-1.0, min(1.0, c)))):.1f} deg beyond 60 deg"
+    return ""
+
+
+def _height_problem(height_m: float) -> str:
+    if not isinstance(height_m, (int, float)) or not math.isfinite(height_m):
+        return f"height {height_m!r} is not finite"
+    if height_m <= 0.0:
+        return f"height {height_m:.3f} m is not positive"
+    return ""
+
+
+class Localizer:
+    """Frame + attitude + height + keyframe -> Fix | NoFix. Builds the undistortion map once."""
+
+    def __init__(self, camera: CameraModel, cfg: VisionConfig) -> None:
+        self.camera = camera
+        self.cfg = cfg
+        self.undistorter = Undistorter(camera, cfg.virtual_width_px, cfg.virtual_height_px, cfg.virtual_fov_deg)
+        self.focal_px = float(np.asarray(self.undistorter.K)[0, 0])
+        mask = self._orb_mask()
+        self._orb = OrbExtractor(cfg, mask)
+        raw_valid = np.asarray(camera.valid_mask(), dtype=bool)
+        self._raw_valid_sub = raw_valid[::8, ::8]
+        self._shape = (int(camera.height), int(camera.width))
+
+    def _orb_mask(self) -> NDArray[np.uint8] | None:
+        valid = getattr(self.undistorter, "valid", None)
+        if valid is None:
+            return None
+        v = np.asarray(valid)
+        if v.shape != (self.cfg.virtual_height_px, self.cfg.virtual_width_px):
+            return None
+        m = v.astype(np.uint8) * 255
+        if m.all():
+            return None
+        # Keep descriptors away from the black edge of the lens circle.
+        r = max(self.cfg.orb_patch_px // 2, 1)
+        return cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+
+    # -- features -------------------------------------------------------------------------------
+
+    def image_problem(self, image: object) -> str:
+        """Why `image` cannot be used ('' if it can): type, shape, blank or saturated."""
+        if not isinstance(image, np.ndarray):
+            return f"image is {type(image).__name__}, not a numpy array"
+        if image.dtype != np.uint8:
+            return f"image dtype {image.dtype}, expected uint8"
+        if image.shape != self._shape:
+            return f"image shape {image.shape}, expected {self._shape} (mono)"
+        sub = image[::8, ::8]
+        vals = sub[self._raw_valid_sub] if self._raw_valid_sub.shape == sub.shape else sub.ravel()
+        if vals.size == 0:
+            return "no valid pixels"
+        if float(np.mean(vals >= SATURATED)) > self.cfg.image_max_saturated:
+            return "image saturated"
+        if float(vals.std()) < self.cfg.image_min_contrast:
+            return "image blank (no contrast)"
+        return ""
+
+    def features(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
+        """ORB keypoints (N, 2) in the virtual pinhole image and descriptors (N, 32) of a raw frame."""
+        virtual = self.undistorter.apply(image)
+        return self._orb.detect(virtual)
+
+    def _ground(self, px: NDArray[np.float32], roll: float, pitch: float,
+                height_m: float) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_]]:
+        if len(px) == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 2)), np.zeros(0, bool)
+        rays = np.asarray(self.undistorter.rays(px), dtype=np.float64)
+        ground, valid = ground_points(rays, roll, pitch, height_m)
+        return rays.astype(np.float32), ground, valid
+
+    def describe(self, image: NDArray[np.uint8], roll: float, pitch: float, height_m: float) -> GroundFeatures:
+        """Keyframe features of a raw frame taken at (roll, pitch, vertical height).
+
+        Raises ValueError naming the problem if the image, attitude or height is unusable (a
+        keyframe must not be recorded from such a frame)."""
+        problem = self.image_problem(image) or _attitude_problem(roll, pitch) or _height_problem(height_m)
+        if problem:
+            raise ValueError(f"cannot describe keyframe: {problem}")
+        px, desc = self.features(image)
+        rays, ground, valid = self._ground(px, roll, pitch, height_m)
+        return GroundFeatures(px=np.ascontiguousarray(px[valid]), rays=np.ascontiguousarray(rays[valid]),
+                              ground=np.ascontiguousarray(ground[valid]),
+                              descriptors=np.ascontiguousarray(desc[valid]),
+                              height_m=float(height_m), roll=float(roll), pitch=float(pitch))
+
+    # -- localisation ---------------------------------------------------------------------------
+
+    def _prepare(self, frame: Frame, attitude: Attitude, height_m: float) -> _Live | NoFix:
+        t = float(frame.t) if isinstance(frame.t, (int, float)) else math.nan
+        problem = self.image_problem(frame.image)
+        if problem:
+            return NoFix(t, NoFixReason.IMAGE_INVALID, detail=problem)
+        if not attitude.is_finite():
+            return NoFix(t, NoFixReason.INVALID_ATTITUDE, detail="attitude is not finite")
+        problem = _attitude_problem(attitude.roll, attitude.pitch)
+        if problem:
+            return NoFix(t, NoFixReason.INVALID_ATTITUDE, detail=problem)
+        problem = _height_problem(height_m)
+        if problem:
+            return NoFix(t, NoFixReason.INVALID_HEIGHT, detail=problem)
+        px, desc = self.features(frame.image)
+        _, ground, valid = self._ground(px, attitude.roll, attitude.pitch, float(height_m))
+        n = int(np.count_nonzero(valid))
+        if n < self.cfg.min_features:
+            return NoFix(t, NoFixReason.TOO_FEW_FEATURES, detail=f"{n} features in the frame")
+        return _Live(ground=ground[valid], descriptors=desc[valid], n_features=n)
+
+    def threshold_m(self, height_m: float) -> float:
+        """RANSAC inlier distance on the ground at this height."""
+        return max(self.cfg.ransac_threshold_m_per_m * height_m, self.cfg.ransac_threshold_min_m)
+
+    def match(self, live_ground: NDArray[np.float64], live_desc: NDArray[np.uint8], keyframe: GroundFeatures,
+              height_m: float, predicted: Sequence[float] | None = None) -> Matches:
+        """Matches (live = query, keyframe = train), gated by `predicted` when given."""
+        cfg = self.cfg
+        allowed = None
+        if predicted is not None and cfg.gate_radius_m_per_m > 0.0 and len(predicted) >= 2 \
+                and all(math.isfinite(float(v)) for v in predicted[:2]):
+            radius = cfg.gate_radius_m_per_m * max(height_m, keyframe.height_m)
+            allowed = prediction_gate(live_ground, keyframe.ground, tuple(float(v) for v in predicted), radius,
+                                      math.radians(cfg.gate_yaw_tolerance_deg))
+        return match_descriptors(live_desc, keyframe.descriptors, cfg.ratio_test, cfg.max_hamming, allowed,
+                                 train_points=keyframe.ground, repeat_hamming=cfg.repeat_hamming,
+                                 repeat_separation_m=cfg.ambiguity_separation_m_per_m * keyframe.height_m)
+
+    def repetitive(self, m: Matches) -> bool:
+        """True when the ratio test threw away many features because they have distant look-alikes."""
+        return m.repeated >= self.cfg.min_matches and m.repeated >= self.cfg.repetition_fraction * max(m.strong, 1)
+
+    def fit(self, src: NDArray[np.float64], dst: NDArray[np.float64], height_m: float, seed: int) -> RigidFit | None:
+        """The rigid RANSAC fit ``dst ≈ R src + t`` with this configuration's parameters."""
+        cfg = self.cfg
+        return ransac_rigid(
+            src, dst, self.threshold_m(height_m), seed=seed, confidence=cfg.ransac_confidence,
+            min_inlier_ratio=cfg.ransac_min_inlier_ratio, max_iterations=cfg.ransac_max_iterations,
+            sample_size=cfg.ransac_sample_size, separation_m=cfg.ambiguity_separation_m_per_m * height_m,
+            sigma_floor_m=0.5 * height_m / self.focal_px,
+        )
+
+    def judge(self, fit: RigidFit | None, matches: int, height_m: float, t: float,
+              keyframe_index: int) -> Fix | NoFix:
+        """Turn a rigid fit into a Fix, or the NoFix that the consensus and ambiguity rules demand."""
+        cfg = self.cfg
+        if fit is None:
+            return NoFix(t, NoFixReason.NO_CONSENSUS, keyframe_index, matches, detail="no hypothesis")
+        inl = fit.n_inliers
+        consensus = inl / matches if matches else 0.0
+        if fit.alt_support >= max(cfg.ambiguity_ratio * fit.best_support, cfg.min_inliers):
+            return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, matches, inl, consensus,
+                         detail=f"runner-up {fit.alt_support} vs {fit.best_support} at "
+                                f"{np.linalg.norm(fit.alt_t - fit.t):.2f} m")
+        if inl < cfg.min_inliers or consensus < cfg.consensus_floor:
+            return NoFix(t, NoFixReason.NO_CONSENSUS, keyframe_index, matches, inl, consensus,
+                         detail=f"{inl}/{matches} inliers")
+        return Fix(t=t, keyframe=keyframe_index, dx=float(fit.t[0]), dy=float(fit.t[1]),
+                   dyaw=wrap_pi(fit.yaw), inliers=inl, matches=matches, consensus=consensus,
+                   rms_m=fit.rms_m, cov=fit.cov, height_m=float(height_m))
+
+    def _solve(self, live: _Live, frame: Frame, height_m: float, keyframe: GroundFeatures, keyframe_index: int,
+               predicted: Sequence[float] | None) -> Fix | NoFix:
+        t = float(frame.t)
+        if len(keyframe) < self.cfg.min_features:
+            return NoFix(t, NoFixReason.TOO_FEW_FEATURES, keyframe_index,
+                         detail=f"{len(keyframe)} features in the keyframe")
+        m = self.match(live.ground, live.descriptors, keyframe, height_m, predicted)
+        n = len(m)
+        if n < self.cfg.min_matches:
+            if self.repetitive(m):
+                return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n,
+                             detail=f"repetitive ground: {m.repeated}/{m.strong} features have distant look-alikes")
+            return NoFix(t, NoFixReason.TOO_FEW_MATCHES, keyframe_index, n, detail=f"{n} matches")
+        seed = ((int(frame.seq) & 0xFFFFFFFF) << 16) ^ (keyframe_index & 0xFFFF)
+        fit = self.fit(live.ground[m.query], keyframe.ground[m.train], height_m, seed)
+        res = self.judge(fit, n, height_m, t, keyframe_index)
+        if isinstance(res, NoFix) and res.reason is NoFixReason.NO_CONSENSUS and self.repetitive(m):
+            return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n, res.inliers, res.consensus,
+                         detail=f"repetitive ground: {m.repeated}/{m.strong} features have distant look-alikes; "
+                                f"{res.detail}")
+        return res
+
+    def locate(self, frame: Frame, attitude: Attitude, height_m: float, keyframe: GroundFeatures,
+               keyframe_index: int = -1, predicted: Sequence[float] | None = None) -> Fix | NoFix:
+        """Position of this frame relative to `keyframe`; never raises on bad input.
+
+        height_m: vertical height above ground (geometry.vertical_height of the slant range).
+        predicted: optional expected (dx, dy) or (dx, dy, dyaw) of the Fix; matches whose implied
+        offset is far from it are not considered. Fix.dx, dy: the current camera's nadir point
+        relative to the keyframe's, in the keyframe's level heading frame; dyaw = current yaw −
+        keyframe yaw. Fitted as P_kf = R(dyaw) P_cur + (dx, dy).
+        """
+        try:
+            live = self._prepare(frame, attitude, height_m)
+            if isinstance(live, NoFix):
+                return live
+            return self._solve(live, frame, float(height_m), keyframe, keyframe_index, predicted)
+        except (cv2.error, ValueError, TypeError, AttributeError, IndexError, FloatingPointError) as e:
+            t = float(frame.t) if isinstance(getattr(frame, "t", None), (int, float)) else math.nan
+            return NoFix(t, NoFixReason.IMAGE_INVALID, keyframe_index, detail=f"{type(e).__name__}: {e}")
+
+    def locate_best(self, frame: Frame, attitude: Attitude, height_m: float, keyframes: Sequence[GroundFeatures],
+                    predicted: Sequence[float] | None = None, neighbours: int = 2) -> Fix | NoFix:
+        """Locate against the keyframe just below the current height; try `neighbours` keyframes on
+        either side (nearest first) when it gives no fix. The live frame is processed once.
+        Returns the first Fix, or the NoFix of the primary keyframe."""
+        t = float(frame.t) if isinstance(getattr(frame, "t", None), (int, float)) else math.nan
+        if not keyframes:
+            return NoFix(t, NoFixReason.NO_KEYFRAME)
+        try:
+            live = self._prepare(frame, attitude, height_m)
+            if isinstance(live, NoFix):
+                return live
+            first: NoFix | None = None
+            for idx in keyframe_order([k.height_m for k in keyframes], float(height_m), neighbours):
+                res = self._solve(live, frame, float(height_m), keyframes[idx], idx, predicted)
+                if isinstance(res, Fix):
+                    return res
+                first = first or res
+            assert first is not None
+            return first
+        except (cv2.error, ValueError, TypeError, AttributeError, IndexError, FloatingPointError) as e:
+            return NoFix(t, NoFixReason.IMAGE_INVALID, detail=f"{type(e).__name__}: {e}")
+
+
+def keyframe_order(heights: Sequence[float], height_m: float, neighbours: int = 2) -> list[int]:
+    """Keyframe indices to try: the one just below `height_m` (the lowest if all are above), then
+    alternately the next above and the next below, up to `neighbours` on each side."""
+    if not heights:
+        return []
+    h = np.asarray(heights, dtype=np.float64)
+    order = np.argsort(h, kind="stable")
+    sorted_h = h[order]
+    pos = int(np.searchsorted(sorted_h, height_m, side="right")) - 1
+    pos = max(pos, 0)
+    out = [int(order[pos])]
+    for k in range(1, neighbours + 1):
+        for p in (pos + k, pos - k):
+            if 0 <= p < len(order):
+                out.append(int(order[p]))
+    return out
