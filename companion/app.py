@@ -20,13 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Protocol
 
-from companion.config import Config
+import cv2
+
+from companion.config import Config, RecordConfig
 from companion.geometry import vertical_height
 from companion.landing.machine import ACTIVE, Action, Command, Inputs, LandingMachine, LandingState, Outputs
 from companion.ports import Camera, CompanionError, Rangefinder, Vehicle, VehicleError
 from companion.teach.session import TeachSession, load_summary
 from companion.teach.store import KeyframeStore, StoreError
 from companion.types import Fix, FlightMode, Frame, NoFix, Range, Severity, VehicleState
+from companion.vision.attempt import locate_in_order
 from companion.vision.localizer import GroundFeatures, Localizer
 
 log = logging.getLogger("companion.app")
@@ -65,6 +68,37 @@ class NewestFrame:
 
     def want_images(self, wanted: bool) -> None:
         return None
+
+
+class FrameWriter:
+    """Saves live frames losslessly (PNG) beside the records: all, every Nth, or none, within a disk budget."""
+
+    def __init__(self, record_dir: Path, cfg: RecordConfig) -> None:
+        self.dir = record_dir / "live"
+        self.cfg = cfg
+        self.n = 0
+        self.bytes = 0
+        self.full = False
+
+    def save(self, frame: Frame) -> str | None:
+        self.n += 1
+        c = self.cfg
+        if c.live_frames == "none" or self.full or (c.live_frames == "every_nth" and (self.n - 1) % c.every_nth):
+            return None
+        ok, png = cv2.imencode(".png", frame.image)
+        if not ok:
+            return None
+        if self.bytes + png.nbytes > c.disk_budget_mb * 1e6:
+            self.full = True
+            log.warning("live frame recording stopped: disk budget of %s MB reached", c.disk_budget_mb)
+            return None
+        self.dir.mkdir(parents=True, exist_ok=True)
+        name = f"{frame.seq:07d}.png"
+        tmp = self.dir / (name + ".tmp")
+        tmp.write_bytes(png.tobytes())
+        tmp.replace(self.dir / name)
+        self.bytes += png.nbytes
+        return f"live/{name}"
 
 
 @dataclass
@@ -114,6 +148,11 @@ class App:
         if record_dir is not None:
             record_dir.mkdir(parents=True, exist_ok=True)
             self._records = (record_dir / "frames.jsonl").open("a", encoding="utf-8")
+            meta = {"camera": getattr(localizer.camera, "name", ""), "calibration_hash": calibration_hash,
+                    "store": store_path.name, "vision": cfg.vision.model_dump()}
+            (record_dir / "meta.json").write_text(json.dumps(meta, indent=2))
+        self._frame_writer = FrameWriter(record_dir, cfg.record) if record_dir is not None else None
+        self._attempt: dict[str, Any] = {}
         self._last_summary = 0.0
         self._t0: float | None = None
 
@@ -289,17 +328,12 @@ class App:
             return None, 0.0
         kfs = self.machine.teach.keyframes
         att = vs.attitude
+        order = [kfs[p].index for p in req.keyframes]
+        self._attempt = {"kfs": order, "pred": list(req.predicted), "att": [att.roll, att.pitch, att.yaw],
+                         "h": h, "t": frame.t}
 
         def work() -> Fix | NoFix:
-            first: Fix | NoFix | None = None
-            for pos, pred in zip(req.keyframes, req.predicted, strict=True):
-                info = kfs[pos]
-                res = self.localizer.locate(frame, att, h, self.features[info.index], info.index, pred)
-                if isinstance(res, Fix):
-                    return res
-                first = first or res
-            assert first is not None
-            return first
+            return locate_in_order(self.localizer, frame, att, h, order, req.predicted, self.features)
 
         t0 = time.perf_counter()
         res = await asyncio.to_thread(work)
@@ -364,6 +398,9 @@ class App:
             rec["setpoint"] = [out.setpoint.north, out.setpoint.east, out.setpoint.down]
         if vision:
             rec["vision_ms"] = round(vision_ms, 2)
+            rec["attempt"] = self._attempt
+            if frame is not None and self._frame_writer is not None:
+                rec["image"] = self._frame_writer.save(frame)
         est = self.machine.position_estimate()
         if est is not None:
             rec["est"] = [float(est[0]), float(est[1])]

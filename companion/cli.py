@@ -10,6 +10,8 @@ import sys
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("companion.cli_config", "validate a configuration file and print the effective config"),
+    "render": ("companion.sim.render_cli", "save what the downward camera sees at one pose"),
+    "replay": ("companion.cli_replay", "rerun the vision pipeline on recorded flights; failed-localisation rate"),
     "sim": ("companion.cli_sim", "fly a complete simulated precision landing (or --trials N of them)"),
 }
 

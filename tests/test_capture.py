@@ -4,6 +4,7 @@ reconnect and stall detection (with injected grabbers standing in for a device).
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import threading
 import time
@@ -95,7 +96,7 @@ async def test_image_folder_in_name_order(tmp_path: Path) -> None:
     assert idx[-1] == 7  # the newest frame is never lost
     assert all(f.image.shape == (24, 32) and f.image.dtype == np.uint8 for f in frames)
     assert [f.seq for f in frames] == sorted(f.seq for f in frames)
-    assert all(t0 <= a.t <= b.t <= time.monotonic() for a, b in zip(frames, frames[1:], strict=False))
+    assert all(t0 <= a.t <= b.t <= time.monotonic() for a, b in itertools.pairwise(frames))
 
 
 async def test_video_file_to_the_end(tmp_path: Path) -> None:
@@ -180,7 +181,7 @@ async def test_newest_frame_wins_no_backlog() -> None:
         await asyncio.sleep(0.1)  # a slow consumer: ~20 frames are captured meanwhile
     await cam.close()
     seqs = [f.seq for f, _ in got]
-    assert all(b - a > 3 for a, b in zip(seqs, seqs[1:], strict=False)), seqs  # frames were skipped
+    assert all(b - a > 3 for a, b in itertools.pairwise(seqs)), seqs  # frames were skipped
     ages = [at - f.t for f, at in got[1:]]
     assert max(ages) < 0.05, ages  # what is delivered after a pause is fresh, not 0.1 s old
     assert cam.stats.captured > 5 * len(got)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -72,7 +73,7 @@ def test_small_angle_form_agrees_level_and_diverges_with_tilt() -> None:
     # ... but at the tilts of a real flight it is off by far more than the 1 %-of-height budget,
     # and it gets worse with tilt and with distance from the optical axis.
     errs = [worst_error(math.radians(a), math.radians(a), truth) for a in (2, 5, 10, 15)]
-    assert all(b > a for a, b in zip(errs, errs[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(errs))
     assert errs[-1] > 0.05 * h
     assert worst_error(math.radians(10), 0.0, truth) > worst_error(math.radians(10), 0.0, near)
 

@@ -91,7 +91,7 @@ def test_ransac_recovers_transform_with_70_percent_outliers(size: int) -> None:
     assert np.count_nonzero(fit.inliers & ~bad) >= 0.95 * np.count_nonzero(~bad)
     assert fit.rms_m < 0.03
     # The refit is least squares on its inliers.
-    yaw_ls, t_ls = procrustes_2d(src[fit.inliers], dst[fit.inliers])
+    yaw_ls, _ = procrustes_2d(src[fit.inliers], dst[fit.inliers])
     assert fit.yaw == pytest.approx(yaw_ls, abs=1e-12)
 
 

@@ -130,8 +130,8 @@ def _rows() -> tuple[Row, ...]:
     ]
     for s in sorted(ACTIVE, key=lambda x: x.value):
         for e in FAULTS:
-            if s is S.FINAL_DESCENT and e is Event.FIX_TIMEOUT:
-                continue  # the final descent is allowed to be blind
+            if s in (S.FINAL_DESCENT, S.RECOVERY_CLIMB) and e is Event.FIX_TIMEOUT:
+                continue  # the final descent may be blind; the recovery climb has its own time limit
             act = Action.RELEASE_TO_PILOT if e is Event.PILOT_OVERRIDE else Action.RELEASE_FALLBACK
             rows.append(Row(s, e, "any time", S.FALLBACK, act))
     return tuple(rows)

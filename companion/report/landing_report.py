@@ -8,8 +8,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 LANDING_STATES = {"RETURN", "DESCEND_MATCH", "RECOVERY_CLIMB", "HOLD_1M", "FINAL_DESCENT", "LANDED"}
 

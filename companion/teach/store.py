@@ -88,7 +88,7 @@ class KeyframeStore:
         if not p.is_file():
             raise StoreError(f"{p}: no keyframe store")
         try:
-            conn = sqlite3.connect(p, isolation_level=None)
+            conn = sqlite3.connect(p, isolation_level=None, check_same_thread=False)
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=FULL")
             rows = dict(conn.execute("SELECT key, value FROM meta").fetchall())

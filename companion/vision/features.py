@@ -23,7 +23,7 @@ class OrbExtractor:
     def __init__(self, cfg: VisionConfig, mask: NDArray[np.uint8] | None = None) -> None:
         self.cfg = cfg
         self.mask = mask
-        self._orb = cv2.ORB_create(
+        self._orb = cv2.ORB.create(
             nfeatures=cfg.orb_features,
             scaleFactor=cfg.orb_scale_factor,
             nlevels=cfg.orb_levels,

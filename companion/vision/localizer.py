@@ -59,12 +59,15 @@ class GroundFeatures:
 
 
 @dataclass(frozen=True)
-class _Live:
-    """A live frame reduced to what matching needs."""
+class LiveFeatures:
+    """A live frame reduced to what matching needs (keypoints whose ray meets the ground)."""
 
+    px: NDArray[np.float32]
     ground: NDArray[np.float64]
     descriptors: NDArray[np.uint8]
-    n_features: int
+
+    def __len__(self) -> int:
+        return int(self.descriptors.shape[0])
 
 
 def _attitude_problem(roll: float, pitch: float) -> str:
@@ -110,7 +113,8 @@ class Localizer:
             return None
         # Keep descriptors away from the black edge of the lens circle.
         r = max(self.cfg.orb_patch_px // 2, 1)
-        return cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return np.asarray(cv2.erode(m, kernel), dtype=np.uint8)
 
     # -- features -------------------------------------------------------------------------------
 
@@ -141,7 +145,7 @@ class Localizer:
                 height_m: float) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_]]:
         if len(px) == 0:
             return np.zeros((0, 3), np.float32), np.zeros((0, 2)), np.zeros(0, bool)
-        rays = np.asarray(self.undistorter.rays(px), dtype=np.float64)
+        rays = np.asarray(self.undistorter.rays(px.astype(np.float64)), dtype=np.float64)
         ground, valid = ground_points(rays, roll, pitch, height_m)
         return rays.astype(np.float32), ground, valid
 
@@ -162,7 +166,8 @@ class Localizer:
 
     # -- localisation ---------------------------------------------------------------------------
 
-    def _prepare(self, frame: Frame, attitude: Attitude, height_m: float) -> _Live | NoFix:
+    def prepare(self, frame: Frame, attitude: Attitude, height_m: float) -> LiveFeatures | NoFix:
+        """Checks and features of a live frame, done once however many keyframes it is tried against."""
         t = float(frame.t) if isinstance(frame.t, (int, float)) else math.nan
         problem = self.image_problem(frame.image)
         if problem:
@@ -180,7 +185,7 @@ class Localizer:
         n = int(np.count_nonzero(valid))
         if n < self.cfg.min_features:
             return NoFix(t, NoFixReason.TOO_FEW_FEATURES, detail=f"{n} features in the frame")
-        return _Live(ground=ground[valid], descriptors=desc[valid], n_features=n)
+        return LiveFeatures(px=px[valid], ground=ground[valid], descriptors=desc[valid])
 
     def threshold_m(self, height_m: float) -> float:
         """RANSAC inlier distance on the ground at this height."""
@@ -233,8 +238,9 @@ class Localizer:
                    dyaw=wrap_pi(fit.yaw), inliers=inl, matches=matches, consensus=consensus,
                    rms_m=fit.rms_m, cov=fit.cov, height_m=float(height_m))
 
-    def _solve(self, live: _Live, frame: Frame, height_m: float, keyframe: GroundFeatures, keyframe_index: int,
-               predicted: Sequence[float] | None) -> Fix | NoFix:
+    def solve(self, live: LiveFeatures, frame: Frame, height_m: float, keyframe: GroundFeatures, keyframe_index: int,
+              predicted: Sequence[float] | None = None) -> Fix | NoFix:
+        """Match a prepared live frame against one keyframe and judge the rigid fit."""
         t = float(frame.t)
         if len(keyframe) < self.cfg.min_features:
             return NoFix(t, NoFixReason.TOO_FEW_FEATURES, keyframe_index,
@@ -266,10 +272,10 @@ class Localizer:
         keyframe yaw. Fitted as P_kf = R(dyaw) P_cur + (dx, dy).
         """
         try:
-            live = self._prepare(frame, attitude, height_m)
+            live = self.prepare(frame, attitude, height_m)
             if isinstance(live, NoFix):
                 return live
-            return self._solve(live, frame, float(height_m), keyframe, keyframe_index, predicted)
+            return self.solve(live, frame, float(height_m), keyframe, keyframe_index, predicted)
         except (cv2.error, ValueError, TypeError, AttributeError, IndexError, FloatingPointError) as e:
             t = float(frame.t) if isinstance(getattr(frame, "t", None), (int, float)) else math.nan
             return NoFix(t, NoFixReason.IMAGE_INVALID, keyframe_index, detail=f"{type(e).__name__}: {e}")
@@ -283,12 +289,12 @@ class Localizer:
         if not keyframes:
             return NoFix(t, NoFixReason.NO_KEYFRAME)
         try:
-            live = self._prepare(frame, attitude, height_m)
+            live = self.prepare(frame, attitude, height_m)
             if isinstance(live, NoFix):
                 return live
             first: NoFix | None = None
             for idx in keyframe_order([k.height_m for k in keyframes], float(height_m), neighbours):
-                res = self._solve(live, frame, float(height_m), keyframes[idx], idx, predicted)
+                res = self.solve(live, frame, float(height_m), keyframes[idx], idx, predicted)
                 if isinstance(res, Fix):
                     return res
                 first = first or res

@@ -86,8 +86,8 @@ def homography(m: PeerInput) -> PeerResult | None:
     _, rots, trans, normals = cv2.decomposeHomographyMat(h, m.k)
     n_exp = _level_from_cam(m.roll_kf, m.pitch_kf).T @ np.array([0.0, 0.0, 1.0])
     best = max(range(len(rots)), key=lambda i: float(np.asarray(normals[i]).reshape(3) @ n_exp))
-    t_metric = np.asarray(trans[best]).reshape(3) * m.height_kf_m
-    dx, dy, dyaw = _pose_to_fix(np.asarray(rots[best]), t_metric, m)
+    t_metric: F64 = np.asarray(trans[best], dtype=np.float64).reshape(3) * m.height_kf_m
+    dx, dy, dyaw = _pose_to_fix(np.asarray(rots[best], dtype=np.float64), t_metric, m)
     return PeerResult(dx, dy, dyaw, int(np.count_nonzero(inl)))
 
 
@@ -112,7 +112,8 @@ def essential(m: PeerInput) -> PeerResult | None:
     if depth.size == 0:
         return None
     scale = m.height_kf_m / float(np.median(depth))
-    dx, dy, dyaw = _pose_to_fix(rot, t.reshape(3) * scale, m)
+    t_metric: F64 = np.asarray(t, dtype=np.float64).reshape(3) * scale
+    dx, dy, dyaw = _pose_to_fix(np.asarray(rot, dtype=np.float64), t_metric, m)
     return PeerResult(dx, dy, dyaw, int(n))
 
 

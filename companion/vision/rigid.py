@@ -180,8 +180,15 @@ def ransac_rigid(
     count as distinct from the winner for the ambiguity figures. Returns None when no hypothesis
     has at least `sample_size` + 1 inliers (or there are too few points).
     """
-    src = np.ascontiguousarray(src, dtype=np.float64)
-    dst = np.ascontiguousarray(dst, dtype=np.float64)
+    src64: F64 = np.ascontiguousarray(src, dtype=np.float64)
+    dst64: F64 = np.ascontiguousarray(dst, dtype=np.float64)
+    return _ransac(src64, dst64, threshold_m, seed, confidence, min_inlier_ratio, max_iterations, sample_size,
+                   separation_m, precheck, sigma_floor_m, refine_steps)
+
+
+def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float, min_inlier_ratio: float,
+            max_iterations: int, sample_size: int, separation_m: float, precheck: bool, sigma_floor_m: float,
+            refine_steps: int) -> RigidFit | None:
     n = src.shape[0]
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2:
         raise ValueError(f"ransac_rigid needs two (N, 2) arrays, got {src.shape} and {dst.shape}")

@@ -1,0 +1,97 @@
+"""`companion replay DIR`: rerun the vision pipeline on a recorded flight (keyframe store + live frames)
+and compare with what was computed in flight; prints the failed-localisation percentage (thesis Fig. 4.2)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from companion.config import VisionConfig
+from companion.teach.session import load_summary
+from companion.teach.store import KeyframeStore, StoreError
+from companion.types import Attitude, Fix, Frame
+from companion.vision.attempt import locate_in_order
+from companion.vision.camera import CalibrationError, load_camera
+from companion.vision.localizer import Localizer
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dirs", nargs="+", help="flight record folders (frames.jsonl, meta.json, the keyframe store)")
+    p.add_argument("--quiet", action="store_true", help="only the summary lines")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+
+
+def replay(d: Path, quiet: bool = True) -> dict[str, Any]:
+    """Rerun every recorded vision attempt of one flight. Raises ValueError naming what is wrong."""
+    try:
+        meta = json.loads((d / "meta.json").read_text())
+        camera = load_camera(meta["camera"])
+        vision = VisionConfig.model_validate(meta["vision"])
+    except (OSError, KeyError, ValueError, CalibrationError) as e:
+        raise ValueError(f"{d}: unusable meta.json ({e})") from None
+    try:
+        store = KeyframeStore.open(d / meta.get("store", "teach.sqlite"), meta.get("calibration_hash"))
+        _, feats = load_summary(store)
+    except (StoreError, ValueError) as e:
+        raise ValueError(f"{d}: {e}") from None
+    loc = Localizer(camera, vision)
+    n = same = failed = 0
+    rows = []
+    with (d / "frames.jsonl").open(encoding="utf-8") as fh:
+        for line in fh:
+            rec = json.loads(line)
+            if "attempt" not in rec or not rec.get("image"):
+                continue
+            a = rec["attempt"]
+            img = cv2.imread(str(d / rec["image"]), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise ValueError(f"{d / rec['image']}: unreadable frame")
+            pred = [None if p is None else (float(p[0]), float(p[1])) for p in a["pred"]]
+            att = Attitude(a["t"], *a["att"])
+            res = locate_in_order(loc, Frame(a["t"], img, int(rec.get("seq") or 0)), att, a["h"], a["kfs"], pred, feats)
+            n += 1
+            if isinstance(res, Fix):
+                live = rec.get("fix")
+                ok = live is not None and (live["dx"], live["dy"], live["dyaw"], live["inliers"]) == \
+                    (res.dx, res.dy, res.dyaw, res.inliers)
+                rows.append(f"{rec.get('seq'):>6} kf {res.keyframe:>3} dx {res.dx:+.3f} dy {res.dy:+.3f} "
+                            f"cons {res.consensus:.2f} {'same' if ok else 'DIFFERENT'}")
+            else:
+                failed += 1
+                live = rec.get("nofix")
+                ok = live is not None and live["reason"] == res.reason.name
+                rows.append(f"{rec.get('seq'):>6} kf {res.keyframe:>3} NoFix {res.reason.value} {'same' if ok else 'DIFFERENT'}")
+            same += ok
+    store.close()
+    if not quiet:
+        print("\n".join(rows))
+    return {"dir": str(d), "camera": meta["camera"], "frames": n, "reproduced": same,
+            "failed_pct": round(100.0 * failed / n, 2) if n else None}
+
+
+def run(args: argparse.Namespace) -> int:
+    out = []
+    for d in args.dirs:
+        try:
+            r = replay(Path(d), args.quiet)
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 1
+        out.append(r)
+        print(f"{r['dir']}: lens {r['camera']}: {r['frames']} frames, failed localisations "
+              f"{r['failed_pct']} %, reproduced {r['reproduced']}/{r['frames']}")
+    by_lens: dict[str, list[dict[str, Any]]] = {}
+    for r in out:
+        by_lens.setdefault(r["camera"], []).append(r)
+    for lens, rs in sorted(by_lens.items()):
+        frames = sum(r["frames"] for r in rs)
+        failed = sum(r["frames"] * (r["failed_pct"] or 0) / 100 for r in rs)
+        print(f"lens {lens}: failed localisations {100 * failed / max(frames, 1):.1f} % of {frames} frames")
+    if args.json:
+        print(json.dumps({"flights": out}))
+    return 0

@@ -1,0 +1,461 @@
+"""Ground link over MQTT (aiomqtt): status, events and commands. It never delays flight.
+
+Topics, for ``v = MqttConfig.vehicle_id``:
+
+- ``companion/<v>/status`` — retained JSON, the newest status handed to `publish_status`, sent at most
+  ``status_rate_hz`` (newer status replaces an unsent one). Every status carries ``"online": true``.
+  The MQTT last will is a retained ``{"vehicle": v, "online": false}`` on this same topic, so one
+  retained topic tells the ground both what the companion last said and whether it is still there;
+  a clean shutdown (cancelling `run`) publishes the same offline status before disconnecting.
+- ``companion/<v>/event`` — JSON, QoS 1, one per `publish_event` (state transitions, latched
+  faults). Events wait in a bounded queue (``queue_size``); when it is full the oldest is dropped.
+- ``companion/<v>/cmd`` — JSON commands from the ground, validated strictly (`parse_command`):
+  ``{"cmd": "start"}``, ``{"cmd": "abort", "reason": "..."}``,
+  ``{"cmd": "clear-teach", "confirm": true}``, each with an optional request ``"id"``. A command that
+  is oversized, not UTF-8 JSON, not exactly one of these shapes, or retained (a stale command kept by
+  the broker) is dropped and logged (rate-limited: the first one at once, then a count at most
+  every 10 s). Who may publish commands is enforced by the broker's ACL (docs/mqtt.md); the
+  companion cannot see the publisher's identity.
+
+`publish_status` and `publish_event` are plain, non-blocking calls for the event-loop thread: they
+serialise and enqueue, nothing else, and never raise. `run()` is the only task: it connects,
+reconnects with jittered exponential backoff (``reconnect_min_s`` doubling up to ``reconnect_max_s``)
+and drains the queue; broker trouble is logged, never raised. Validated commands come out of
+`commands()`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import dataclasses
+import enum
+import json
+import logging
+import math
+import random
+import re
+import ssl
+import time
+from collections.abc import AsyncIterator, Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import aiomqtt
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from companion.config import MqttConfig
+from companion.ports import CompanionError
+
+_LOG = logging.getLogger(__name__)
+
+COMMAND_QUEUE_SIZE = 16
+"""Validated commands buffered for `commands()`; beyond that the oldest is dropped (and logged)."""
+RECENT_COMMAND_IDS = 64
+"""Command ids remembered to drop QoS 1 redeliveries of the same command."""
+REJECT_LOG_INTERVAL_S = 10.0
+"""Rejected commands and dropped messages are logged at most this often (with a count)."""
+OFFLINE_PUBLISH_TIMEOUT_S = 1.0
+"""Time allowed, at shutdown, for the final offline status."""
+_VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
+
+
+class GroundLinkError(CompanionError):
+    """The ground link is misconfigured, or not connected in time."""
+
+
+class CommandRejected(GroundLinkError):
+    """A command from the ground was refused; the message says why."""
+
+
+# ---------------------------------------------------------------- commands
+
+class _Cmd(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    id: str | None = Field(None, pattern=_ID_PATTERN, description="request id chosen by the ground")
+
+
+class StartCommand(_Cmd):
+    """Begin the precision landing now."""
+
+    cmd: Literal["start"]
+
+
+class AbortCommand(_Cmd):
+    """Stop the precision landing and hand the vehicle to the autopilot's fallback."""
+
+    cmd: Literal["abort"]
+    reason: str | None = Field(None, max_length=200)
+
+
+class ClearTeachCommand(_Cmd):
+    """Delete the recorded keyframes; destructive, so it must say confirm: true."""
+
+    cmd: Literal["clear-teach"]
+    confirm: Literal[True]
+
+
+Command = Annotated[StartCommand | AbortCommand | ClearTeachCommand, Field(discriminator="cmd")]
+_COMMAND: TypeAdapter[StartCommand | AbortCommand | ClearTeachCommand] = TypeAdapter(Command)
+
+
+def parse_command(payload: object, *, max_bytes: int, retained: bool = False) -> StartCommand | AbortCommand | ClearTeachCommand:
+    """Validate one command message; raise CommandRejected naming what is wrong."""
+    if retained:
+        raise CommandRejected("retained command (stale; commands must be sent live, retain=false)")
+    if not isinstance(payload, bytes | bytearray):
+        raise CommandRejected(f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > max_bytes:
+        raise CommandRejected(f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    try:
+        text = bytes(payload).decode("utf-8")
+    except UnicodeDecodeError:
+        raise CommandRejected("payload is not UTF-8") from None
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        raise CommandRejected("payload is not JSON") from None
+    if not isinstance(data, dict):
+        raise CommandRejected("payload is not a JSON object")
+    try:
+        return _COMMAND.validate_python(data)
+    except ValidationError as e:
+        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'cmd'}: {err['msg']}"
+                             for err in e.errors()[:3])
+        raise CommandRejected(f"invalid command: {problems}") from None
+
+
+# ---------------------------------------------------------------- helpers
+
+def backoff_delays(min_s: float, max_s: float, rng: random.Random) -> Iterator[float]:
+    """Reconnect delays: exponential from min_s to max_s, each drawn uniformly from [d/2, d]."""
+    d = min_s
+    while True:
+        yield rng.uniform(d / 2.0, d)
+        d = min(max_s, d * 2.0)
+
+
+def to_json_value(value: Any, _depth: int = 0) -> Any:
+    """A JSON-safe copy: enums by value, numpy by item/list, dataclasses as dicts, non-finite as null."""
+    if _depth > 8:
+        return str(value)
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, enum.Enum):
+        return to_json_value(value.value, _depth + 1)
+    if isinstance(value, np.generic):
+        return to_json_value(value.item(), _depth + 1)
+    if isinstance(value, np.ndarray):
+        return to_json_value(value.tolist(), _depth + 1)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_json_value(getattr(value, f.name), _depth + 1) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): to_json_value(v, _depth + 1) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        items = sorted(value, key=str) if isinstance(value, set | frozenset) else value
+        return [to_json_value(v, _depth + 1) for v in items]
+    return str(value)
+
+
+class RateLimitedLog:
+    """Logs the first occurrence of a kind at once, then at most once per interval with a count."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float, clock: Callable[[], float]) -> None:
+        self._log, self._interval, self._clock = logger, interval_s, clock
+        self._next: dict[str, float] = {}
+        self._suppressed: collections.Counter[str] = collections.Counter()
+
+    def warning(self, kind: str, msg: str, *args: object) -> None:
+        now = self._clock()
+        if now < self._next.get(kind, -math.inf):
+            self._suppressed[kind] += 1
+            return
+        n = self._suppressed.pop(kind, 0)
+        if n:
+            self._log.warning(msg + " (and %d more since the last report)", *args, n)
+        else:
+            self._log.warning(msg, *args)
+        self._next[kind] = now + self._interval
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Topics:
+    status: str
+    event: str
+    cmd: str
+
+    @classmethod
+    def for_vehicle(cls, vehicle_id: str) -> Topics:
+        base = f"companion/{vehicle_id}"
+        return cls(f"{base}/status", f"{base}/event", f"{base}/cmd")
+
+
+@dataclasses.dataclass
+class LinkStats:
+    connects: int = 0
+    status_published: int = 0
+    events_published: int = 0
+    events_dropped: int = 0
+    commands_accepted: int = 0
+    commands_rejected: int = 0
+    unserialisable: int = 0
+
+
+def _tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
+    if not cfg.tls:
+        return None
+    try:
+        ctx = ssl.create_default_context(cafile=cfg.tls_ca_file or None)
+        if cfg.tls_cert_file:
+            ctx.load_cert_chain(cfg.tls_cert_file, cfg.tls_key_file or None)
+    except (OSError, ssl.SSLError) as e:
+        raise GroundLinkError(f"mqtt TLS files (tls_ca_file / tls_cert_file / tls_key_file): {e}") from None
+    return ctx
+
+
+def _password(cfg: MqttConfig) -> str | None:
+    if cfg.password_file:
+        try:
+            return Path(cfg.password_file).read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as e:
+            raise GroundLinkError(f"mqtt.password_file {cfg.password_file!r}: cannot read: {e}") from None
+    return cfg.password or None
+
+
+# ---------------------------------------------------------------- the link
+
+class GroundLink:
+    """Status, events and commands between the companion and the ground over one MQTT connection."""
+
+    def __init__(self, config: MqttConfig, *, logger: logging.Logger | None = None,
+                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time,
+                 rng: random.Random | None = None) -> None:
+        if not _VEHICLE_ID.match(config.vehicle_id):
+            raise GroundLinkError(f"mqtt.vehicle_id {config.vehicle_id!r}: use 1-64 letters, digits, '_', '.', '-' "
+                                  "(no '/', '+', '#' or spaces)")
+        self._cfg = config
+        self._log = logger or _LOG
+        self._clock, self._wall = clock, wall_clock
+        self._rng = rng or random.Random()
+        self.topics = Topics.for_vehicle(config.vehicle_id)
+        self._password = _password(config)
+        self._tls = _tls_context(config)
+        self._limited = RateLimitedLog(self._log, REJECT_LOG_INTERVAL_S, clock)
+        self._events: collections.deque[bytes] = collections.deque(maxlen=config.queue_size)
+        self._status: bytes | None = None
+        self._status_dirty = False
+        self._next_status_t = -math.inf
+        self._status_seq = 0
+        self._event_seq = 0
+        self._wakeup = asyncio.Event()
+        self._connected = asyncio.Event()
+        self._commands: asyncio.Queue[StartCommand | AbortCommand | ClearTeachCommand] = asyncio.Queue(COMMAND_QUEUE_SIZE)
+        self._recent_ids: collections.deque[str] = collections.deque(maxlen=RECENT_COMMAND_IDS)
+        self._session_was_up = False
+        self.stats = LinkStats()
+
+    @property
+    def connected(self) -> bool:
+        """True while a broker session is up."""
+        return self._connected.is_set()
+
+    @property
+    def offline_payload(self) -> bytes:
+        """The retained status that says the companion is gone (last will and clean shutdown)."""
+        return json.dumps({"vehicle": self._cfg.vehicle_id, "online": False}).encode()
+
+    # ---- the synchronous, non-blocking side (called from the flight loop) ----
+    def _encode(self, fields: Mapping[str, Any], extra: dict[str, Any], what: str) -> bytes | None:
+        try:
+            doc = to_json_value(dict(fields))
+            doc.update(extra)
+            return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+        except (TypeError, ValueError, RecursionError) as e:
+            self.stats.unserialisable += 1
+            self._limited.warning("encode-" + what, "MQTT: %s not serialisable, dropped: %s", what, e)
+            return None
+
+    def publish_status(self, status: Mapping[str, Any]) -> None:
+        """Offer the newest status; it replaces any unsent one and goes out at ≤ status_rate_hz."""
+        self._status_seq += 1
+        payload = self._encode(status, {"vehicle": self._cfg.vehicle_id, "online": True, "seq": self._status_seq,
+                                        "t": self._clock(), "time": self._wall()}, "status")
+        if payload is None:
+            return
+        self._status, self._status_dirty = payload, True
+        self._wakeup.set()
+
+    def publish_event(self, event: Mapping[str, Any]) -> None:
+        """Queue one event (QoS 1); when the queue is full the oldest event is dropped."""
+        self._event_seq += 1
+        payload = self._encode(event, {"vehicle": self._cfg.vehicle_id, "seq": self._event_seq,
+                                       "t": self._clock(), "time": self._wall()}, "event")
+        if payload is None:
+            return
+        if len(self._events) == self._events.maxlen:
+            self.stats.events_dropped += 1
+            self._limited.warning("drop-event", "MQTT: event queue full (%d), oldest event dropped",
+                                  self._cfg.queue_size)
+        self._events.append(payload)
+        self._wakeup.set()
+
+    @property
+    def queued_events(self) -> int:
+        return len(self._events)
+
+    # ---- commands ----
+    async def commands(self) -> AsyncIterator[StartCommand | AbortCommand | ClearTeachCommand]:
+        """Validated commands from the ground, in arrival order."""
+        while True:
+            yield await self._commands.get()
+
+    def _on_command(self, payload: object, retained: bool) -> None:
+        try:
+            command = parse_command(payload, max_bytes=self._cfg.max_command_bytes, retained=retained)
+        except CommandRejected as e:
+            self.stats.commands_rejected += 1
+            self._limited.warning("reject", "MQTT: command on %s rejected: %s", self.topics.cmd, e)
+            return
+        if command.id is not None:
+            if command.id in self._recent_ids:
+                self._log.debug("MQTT: duplicate command id %s ignored", command.id)
+                return
+            self._recent_ids.append(command.id)
+        if self._commands.full():
+            self._commands.get_nowait()
+            self._limited.warning("cmd-overflow", "MQTT: command queue full, oldest command dropped")
+        self.stats.commands_accepted += 1
+        self._log.info("MQTT: command %s accepted", command.cmd)
+        self._commands.put_nowait(command)
+
+    # ---- the task ----
+    async def wait_connected(self, timeout_s: float) -> None:
+        """Wait until a broker session is up; GroundLinkError after timeout_s."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._connected.wait()
+        except TimeoutError:
+            raise GroundLinkError(f"MQTT: not connected to {self._cfg.host}:{self._cfg.port} "
+                                  f"within {timeout_s:.1f} s") from None
+
+    async def run(self) -> None:
+        """Connect, publish and receive until cancelled; reconnect with jittered backoff on any failure."""
+        cfg = self._cfg
+        if not cfg.enabled:
+            self._log.info("MQTT ground link disabled (mqtt.enabled = false)")
+            return
+        delays = backoff_delays(cfg.reconnect_min_s, cfg.reconnect_max_s, self._rng)
+        failures = 0
+        while True:
+            try:
+                await self._session()
+            except* (aiomqtt.MqttError, OSError, TimeoutError) as eg:
+                err: BaseException = eg.exceptions[0]
+                if self._session_was_up:
+                    self._log.warning("MQTT %s:%d: connection lost (%s); reconnecting", cfg.host, cfg.port, err)
+                elif failures == 0:
+                    self._log.warning("MQTT %s:%d: cannot connect (%s); retrying with backoff up to %.1f s",
+                                      cfg.host, cfg.port, err or type(err).__name__, cfg.reconnect_max_s)
+                else:
+                    self._log.debug("MQTT %s:%d: attempt %d failed: %s", cfg.host, cfg.port, failures + 1, err)
+            except* Exception as eg:  # a bug here must not end the side channel, nor reach flight
+                self._log.error("MQTT: unexpected error, reconnecting", exc_info=eg.exceptions[0])
+            finally:
+                self._connected.clear()
+            if self._session_was_up:  # a fresh outage: backoff from the start; already reported
+                delays = backoff_delays(cfg.reconnect_min_s, cfg.reconnect_max_s, self._rng)
+                failures = 1
+            else:
+                failures += 1
+            await asyncio.sleep(next(delays))
+
+    def _client(self) -> aiomqtt.Client:
+        cfg = self._cfg
+        client = aiomqtt.Client(
+            cfg.host, cfg.port,
+            username=cfg.username or None, password=self._password if cfg.username else None,
+            identifier=cfg.client_id or f"companion-{cfg.vehicle_id}",
+            logger=self._log.getChild("paho"),
+            will=aiomqtt.Will(self.topics.status, self.offline_payload, qos=1, retain=True),
+            clean_session=True, keepalive=cfg.keepalive_s, timeout=cfg.connect_timeout_s,
+            tls_context=self._tls,
+        )
+        client._client.connect_timeout = cfg.connect_timeout_s  # TCP connect bound inside paho
+        return client
+
+    async def _session(self) -> None:
+        cfg = self._cfg
+        self._session_was_up = False
+        client = self._client()
+        async with asyncio.timeout(2.0 * cfg.connect_timeout_s):
+            await client.__aenter__()
+        try:
+            await client.subscribe(self.topics.cmd, qos=1, timeout=cfg.publish_timeout_s)
+            self._session_was_up = True
+            self.stats.connects += 1
+            self._connected.set()
+            self._log.info("MQTT: connected to %s:%d as %s%s", cfg.host, cfg.port,
+                           cfg.username or "anonymous", " (TLS)" if self._tls else "")
+            self._status_dirty = self._status is not None  # refresh the retained status at once
+            self._next_status_t = -math.inf
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._outbound(client), name="mqtt-outbound")
+                    tg.create_task(self._inbound(client), name="mqtt-inbound")
+            except asyncio.CancelledError:
+                self._connected.clear()
+                with contextlib.suppress(aiomqtt.MqttError, OSError):
+                    await client.publish(self.topics.status, self.offline_payload, qos=1, retain=True,
+                                         timeout=OFFLINE_PUBLISH_TIMEOUT_S)
+                raise
+        finally:
+            self._connected.clear()
+            with contextlib.suppress(aiomqtt.MqttError, OSError):
+                await client.__aexit__(None, None, None)
+
+    async def _outbound(self, client: aiomqtt.Client) -> None:
+        cfg = self._cfg
+        period = 1.0 / cfg.status_rate_hz
+        while True:
+            self._wakeup.clear()
+            if self._events:
+                payload = self._events.popleft()
+                try:
+                    await client.publish(self.topics.event, payload, qos=1, timeout=cfg.publish_timeout_s)
+                except BaseException:
+                    if len(self._events) < cfg.queue_size:
+                        self._events.appendleft(payload)  # resent after the reconnect
+                    else:
+                        self.stats.events_dropped += 1
+                    raise
+                self.stats.events_published += 1
+                continue
+            now = self._clock()
+            if self._status_dirty and self._status is not None and now >= self._next_status_t:
+                payload, self._status_dirty = self._status, False
+                try:
+                    await client.publish(self.topics.status, payload, qos=1, retain=True,
+                                         timeout=cfg.publish_timeout_s)
+                except BaseException:
+                    self._status_dirty = True
+                    raise
+                self._next_status_t = now + period
+                self.stats.status_published += 1
+                continue
+            wait = self._next_status_t - now if self._status_dirty else period
+            try:
+                async with asyncio.timeout(max(wait, 1e-3)):
+                    await self._wakeup.wait()
+            except TimeoutError:
+                pass
+
+    async def _inbound(self, client: aiomqtt.Client) -> None:
+        async for message in client.messages:
+            if message.topic.matches(self.topics.cmd):
+                self._on_command(message.payload, bool(message.retain))

@@ -1,0 +1,243 @@
+"""Every row of the landing state machine's transition table, plus the behaviour around it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import Config
+from companion.landing.machine import (
+    ACTIVE,
+    TRANSITIONS,
+    Action,
+    Command,
+    Event,
+    Inputs,
+    LandingMachine,
+    LandingState,
+    Row,
+)
+from companion.teach.model import KeyframeInfo, TeachSummary
+from companion.types import Attitude, Fix, FlightMode, Ned, NoFix, NoFixReason, Range, VehicleState
+
+S = LandingState
+CFG = Config()
+
+
+def teach() -> TeachSummary:
+    kfs = []
+    for i, h in enumerate([0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5]):
+        kfs.append(KeyframeInfo(i, h, 0.0, 0.0, 0.0, 0.0, 0.0, -h, float(i), anchor_n=0.0, anchor_e=0.0))
+    return TeachSummary(tuple(kfs), 0.0, 0.0, 0.8)
+
+
+def vs(t: float, *, armed: bool = True, in_air: bool = True, mode: FlightMode = FlightMode.GUIDED,
+       ne: tuple[float, float] = (0.0, 0.0), h: float = 5.0, vel: tuple[float, float, float] = (0, 0, 0),
+       rtl_item: bool = False) -> VehicleState:
+    return VehicleState(t, armed, in_air, mode, Ned(t, ne[0], ne[1], -h), Ned(t, *vel), Attitude(t, 0.0, 0.0, 0.0),
+                        Ned(0.0, 0.0, 0.0, 0.0), 3, rtl_item)
+
+
+def fix(t: float, dx: float = 0.0, dy: float = 0.0, kf: int = 7, consensus: float = 0.8, h: float = 5.0) -> Fix:
+    return Fix(t, kf, dx, dy, 0.0, 100, 120, consensus, 0.01, np.eye(3) * 1e-4, h)
+
+
+def nofix(t: float, kf: int = 7) -> NoFix:
+    return NoFix(t, NoFixReason.NO_CONSENSUS, kf, 40, 5, 0.12)
+
+
+def inp(t: float, h: float = 5.0, **kw: object) -> Inputs:
+    v = kw.pop("vehicle", vs(t, h=h))
+    rng = kw.pop("range", Range(t, h, True))
+    return Inputs(now=t, vehicle=v, range=rng, frame_t=kw.pop("frame_t", t), **kw)  # type: ignore[arg-type]
+
+
+def machine_in(state: LandingState, t: float = 100.0) -> LandingMachine:
+    m = LandingMachine(CFG)
+    if state not in (S.IDLE, S.ASCEND_RECORD):
+        m.set_teach(teach())
+    m.state, m.entered_at = state, t
+    if state in ACTIVE:
+        m.takeover_at = t
+        m.guided_seen = True
+        m.step(inp(t, vision=fix(t)))  # a first fix initialises the estimator
+        m.state, m.entered_at = state, t
+        m.history.clear()
+    return m
+
+
+def drive(row: Row) -> tuple[LandingMachine, list]:
+    """Put a machine in row.state and feed it what causes row.event; return it and its outputs."""
+    m = machine_in(row.state)
+    t = 100.1
+    e = row.event
+    outs = []
+    if e is Event.ARMED:
+        outs.append(m.step(inp(t, h=0.2, vehicle=vs(t, in_air=False, h=0.2, mode=FlightMode.LOITER))))
+    elif e is Event.RESUMED:
+        m.set_teach(teach())
+        outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.AUTO))))
+    elif e is Event.DISARMED:
+        outs.append(m.step(inp(t, h=0.2, vehicle=vs(t, armed=False, in_air=False, h=0.2))))
+    elif e is Event.TEACH_DONE:
+        m.set_teach(teach())
+        outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.AUTO), teach_done=True)))
+    elif e is Event.RTL_NEAR_HOME:
+        outs.append(m.step(inp(t, h=8.0, vehicle=vs(t, mode=FlightMode.RTL, h=8.0, ne=(1.0, 1.0)))))
+    elif e is Event.NO_TEACH_AT_HOME:
+        m.set_teach(None)
+        outs.append(m.step(inp(t, h=8.0, vehicle=vs(t, mode=FlightMode.RTL, h=8.0))))
+    elif e is Event.START_COMMAND:
+        outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.LOITER), command=Command.START)))
+    elif e in (Event.FIX_ACQUIRED, Event.FIX_REGAINED):
+        outs.append(m.step(inp(t, vision=fix(t))))
+    elif e is Event.HOLD_HEIGHT_REACHED:
+        outs.append(m.step(inp(t, h=1.0, vision=fix(t, kf=3, h=1.0))))
+    elif e in (Event.CONSENSUS_LOST, Event.RECOVERY_EXHAUSTED) and row.state is not S.RECOVERY_CLIMB:
+        if e is Event.RECOVERY_EXHAUSTED:
+            m.recovery_attempts = CFG.safety.recovery_max_attempts
+        h = 1.0 if row.state is S.HOLD_1M else 5.0
+        for i in range(CFG.safety.recovery_frames):
+            outs.append(m.step(inp(t + 0.07 * i, h=h, vision=nofix(t + 0.07 * i))))
+    elif e is Event.RECOVERY_EXHAUSTED:
+        outs.append(m.step(inp(t, h=CFG.safety.recovery_ceiling_m + 0.1)))
+    elif e is Event.ALIGNED:
+        for i in range(CFG.control.align_frames):
+            outs.append(m.step(inp(t + 0.07 * i, h=1.0, vision=fix(t + 0.07 * i, kf=3, h=1.0))))
+    elif e is Event.TOUCHDOWN:
+        outs.append(m.step(inp(t, h=0.2, vehicle=vs(t, in_air=False, h=0.2))))
+    elif e is Event.PILOT_OVERRIDE:
+        outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.LOITER))))
+    elif e is Event.CONTROL_REFUSED:
+        m.guided_seen = False
+        outs.append(m.step(inp(t + 3.5, vehicle=vs(t + 3.5, mode=FlightMode.LOITER), vision=fix(t + 3.5))))
+    elif e is Event.STALE_SENSOR:
+        for i in range(40):
+            tt = t + 0.1 * i
+            outs.append(m.step(inp(tt, range=None)))
+    elif e is Event.FIX_TIMEOUT:
+        tt = t + CFG.safety.fix_timeout_s + 1.0
+        outs.append(m.step(inp(tt)))
+    elif e is Event.GEOFENCE:
+        outs.append(m.step(inp(t, vehicle=vs(t, ne=(CFG.safety.geofence_radius_m + 5.0, 0.0)))))
+    elif e is Event.LANDING_TIMEOUT:
+        m.takeover_at = t - CFG.safety.landing_timeout_s - 1.0
+        outs.append(m.step(inp(t, vision=fix(t))))
+    elif e is Event.PIPELINE_ERROR:
+        outs.append(m.step(inp(t, fault="RuntimeError: boom")))
+    elif e is Event.ABORT_COMMAND:
+        outs.append(m.step(inp(t, command=Command.ABORT)))
+    else:  # pragma: no cover - a new event without a test fails loudly
+        raise AssertionError(f"no driver for {e}")
+    return m, outs
+
+
+@pytest.mark.parametrize("row", TRANSITIONS, ids=lambda r: f"{r.state.value}-{r.event.name}")
+def test_every_row(row: Row) -> None:
+    m, outs = drive(row)
+    trs = [o.transition for o in outs if o.transition is not None]
+    assert trs, f"no transition from {row.state} on {row.event}"
+    tr = trs[0]
+    assert (tr.prev, tr.event, tr.next, tr.action) == (row.state, row.event, row.next, row.action)
+    assert m.history[0] == tr
+    assert any(row.next.value in text for _, text in outs[len(outs) - 1 if len(trs) else 0].messages) or \
+        any(row.next.value in text for o in outs for _, text in o.messages)
+
+
+def test_table_is_unique_and_complete() -> None:
+    keys = [(r.state, r.event) for r in TRANSITIONS]
+    assert len(keys) == len(set(keys))
+    for s in ACTIVE:
+        for e in (Event.PILOT_OVERRIDE, Event.STALE_SENSOR, Event.GEOFENCE, Event.ABORT_COMMAND):
+            assert (s, e) in keys
+    assert {r.state for r in TRANSITIONS} == set(LandingState)
+
+
+def test_pilot_override_releases_without_mode_change_within_one_frame() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    out = m.step(inp(100.07, vehicle=vs(100.07, mode=FlightMode.LOITER), vision=fix(100.07)))
+    assert out.transition is not None and out.transition.action is Action.RELEASE_TO_PILOT
+    assert out.state is S.FALLBACK and out.setpoint is None
+
+
+def test_stale_rangefinder_holds_then_falls_back() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    out = m.step(inp(100.1, range=None, vision=fix(100.1)))
+    assert out.state is S.DESCEND_MATCH
+    assert out.setpoint is not None and (out.setpoint.north, out.setpoint.east, out.setpoint.down) == (0, 0, 0)
+    t = 100.1
+    while out.state is S.DESCEND_MATCH and t < 110:
+        t += 0.1
+        out = m.step(inp(t, range=None, vision=fix(t)))
+    assert out.state is S.FALLBACK
+    assert t - 100.1 == pytest.approx(CFG.safety.stale_fallback_s, abs=0.25)
+
+
+def test_stale_camera_holds_then_falls_back() -> None:
+    m = machine_in(S.HOLD_1M)
+    out = m.step(inp(100.1, h=1.0, frame_t=99.0))
+    assert out.setpoint is not None and out.setpoint.down == 0.0 and out.setpoint.north == 0.0
+    t = 100.1
+    while out.state is S.HOLD_1M and t < 110:
+        t += 0.1
+        out = m.step(inp(t, h=1.0, frame_t=99.0))
+    assert out.transition is not None and out.transition.event is Event.STALE_SENSOR
+
+
+def test_single_wrong_fix_is_gated_out() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    for i in range(5):
+        m.step(inp(100.1 + 0.07 * i, vision=fix(100.1 + 0.07 * i, dx=0.05)))
+    est = m.position_estimate()
+    assert est is not None
+    out = m.step(inp(100.5, vision=fix(100.5, dx=3.0)))
+    assert out.info["gated_out"] == "yes"
+    after = m.position_estimate()
+    assert after is not None and abs(after[0] - est[0]) < 1e-9
+
+
+def test_descends_only_inside_the_cone() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    for i in range(8):
+        out = m.step(inp(100.1 + 0.07 * i, vision=fix(100.1 + 0.07 * i, dx=0.05)))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(CFG.control.descent_speed_m_s)
+    m2 = machine_in(S.DESCEND_MATCH)
+    m2.bias.bias = None
+    for i in range(8):
+        out = m2.step(inp(100.1 + 0.07 * i, vision=fix(100.1 + 0.07 * i, dx=3.0)))
+    assert out.setpoint is not None and out.setpoint.down == 0.0
+    # the controller drives towards the target (dx > 0: vehicle forward of it, so fly back / south)
+    assert out.setpoint.north < 0
+
+
+def test_speed_limit_scales_with_height() -> None:
+    m = machine_in(S.HOLD_1M)
+    m.bias.bias = None
+    out = m.step(inp(100.1, h=1.0, vision=fix(100.1, dx=5.0, kf=3, h=1.0)))
+    assert out.setpoint is not None
+    assert math.hypot(out.setpoint.north, out.setpoint.east) <= CFG.control.max_speed_per_m * 1.0 + 1e-6 or \
+        math.hypot(out.setpoint.north, out.setpoint.east) <= CFG.control.min_speed_limit_m_s + 1e-6
+
+
+def test_vision_request_picks_keyframe_below_height() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    m.step(inp(100.1, h=2.4))
+    req = m.vision_request()
+    assert req is not None and req.keyframes[0] == 5  # 2.0 m keyframe
+    assert set(req.keyframes[1:]) == {4, 6}
+
+
+def test_recovery_attempts_are_bounded() -> None:
+    m = machine_in(S.DESCEND_MATCH)
+    t = 100.1
+    for _ in range(CFG.safety.recovery_max_attempts + 1):
+        for _ in range(CFG.safety.recovery_frames):
+            t += 0.07
+            m.step(inp(t, vision=nofix(t)))
+        if m.state is S.RECOVERY_CLIMB:
+            t += 0.07
+            m.step(inp(t, vision=fix(t)))
+    assert m.state is S.FALLBACK
+    assert m.recovery_attempts == CFG.safety.recovery_max_attempts

@@ -1,0 +1,118 @@
+"""Keyframe policy and the crash-safe keyframe store."""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import TeachConfig
+from companion.teach.model import KeyframeInfo
+from companion.teach.policy import KeyframePolicy, schedule
+from companion.teach.store import KeyframeStore, StoredKeyframe, StoreError
+
+
+def test_schedule_matches_thesis() -> None:
+    lv = schedule(TeachConfig())
+    fine = [h for h in lv if h <= 2.0 + 1e-9]
+    coarse = [h for h in lv if h > 2.0 + 1e-9]
+    assert np.allclose(np.diff(fine), 0.1)
+    assert np.allclose(np.diff(coarse), 0.25)
+    assert coarse[-1] == pytest.approx(7.5, abs=0.05)
+
+
+def test_policy_takes_anchor_levels_and_gates() -> None:
+    p = KeyframePolicy(TeachConfig())
+    taken = []
+    for i in range(800):
+        h = 0.2 + i * 0.01
+        rate = 2.0 if 300 <= i < 304 else 0.0  # a burst of fast rotation (blur)
+        if p.consider(h, 0.0, 0.0, rate, 0.0, 0.0).take:
+            taken.append(h)
+    assert taken[0] == pytest.approx(0.2)  # anchor
+    assert p.skipped_blur == 4
+    assert p.done
+    assert 40 <= len(taken) <= 45
+    tilted = KeyframePolicy(TeachConfig())
+    assert not tilted.consider(0.3, math.radians(30), 0.0, 0.0, 0.0, 0.0).take
+    assert tilted.skipped_tilt == 1
+
+
+def test_policy_adds_keyframes_on_sideways_motion() -> None:
+    p = KeyframePolicy(TeachConfig(), half_fov_deg=60.0)
+    assert p.consider(0.25, 0, 0, 0, 0.0, 0.0).take
+    n = sum(p.consider(0.3, 0, 0, 0, 0.0, 0.05 * i).take for i in range(1, 40))
+    assert n >= 5  # sliding 2 m sideways at 0.3 m height needs several keyframes
+
+
+def _kf(i: int, h: float) -> StoredKeyframe:
+    rng = np.random.default_rng(i)
+    n = 50
+    return StoredKeyframe(KeyframeInfo(i, h, 0.01, -0.02, 0.3, 1.0, 2.0, -h, 10.0 + i),
+                          rng.integers(0, 255, (60, 80), dtype=np.uint8),
+                          rng.random((n, 2), dtype=np.float32), rng.random((n, 3), dtype=np.float32),
+                          rng.random((n, 2)), rng.integers(0, 255, (n, 32), dtype=np.uint8))
+
+
+def test_store_round_trip_and_resume(tmp_path: Path) -> None:
+    p = tmp_path / "teach.sqlite"
+    s = KeyframeStore.create(p, "cal1", "flight1")
+    for i in range(3):
+        s.add(_kf(i, 0.25 + i))
+    s.close()  # a restart: everything committed is there
+    s2 = KeyframeStore.open(p, "cal1")
+    kfs = s2.load()
+    assert [k.info.index for k in kfs] == [0, 1, 2]
+    ref = _kf(1, 1.25)
+    assert np.array_equal(kfs[1].image, ref.image) and np.array_equal(kfs[1].descriptors, ref.descriptors)
+    assert np.array_equal(kfs[1].ground, ref.ground)
+    s2.update_anchor(2, 0.5, -0.25, True)
+    assert s2.load()[2].info.anchor_n == 0.5
+
+
+def test_store_refuses_foreign_calibration(tmp_path: Path) -> None:
+    p = tmp_path / "t.sqlite"
+    KeyframeStore.create(p, "cal1", "f").close()
+    with pytest.raises(StoreError, match="another camera calibration"):
+        KeyframeStore.open(p, "cal2")
+
+
+def test_store_refuses_corruption(tmp_path: Path) -> None:
+    p = tmp_path / "t.sqlite"
+    s = KeyframeStore.create(p, "cal1", "f")
+    s.add(_kf(0, 0.25))
+    s.close()
+    conn = sqlite3.connect(p)
+    blob = bytearray(conn.execute("SELECT desc FROM keyframes").fetchone()[0])
+    blob[3] ^= 0xFF
+    conn.execute("UPDATE keyframes SET desc = ?", (bytes(blob),))
+    conn.commit()
+    conn.close()
+    with pytest.raises(StoreError, match="checksum"):
+        KeyframeStore.open(p, "cal1").load()
+
+
+def test_store_refuses_truncated_or_garbage_file(tmp_path: Path) -> None:
+    p = tmp_path / "t.sqlite"
+    s = KeyframeStore.create(p, "cal1", "f")
+    s.add(_kf(0, 0.25))
+    s.close()
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 3])
+    with pytest.raises(StoreError):
+        KeyframeStore.open(p, "cal1").load()
+    p.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(StoreError, match="not a keyframe store"):
+        KeyframeStore.open(p, "cal1")
+
+
+def test_store_refuses_future_schema(tmp_path: Path) -> None:
+    p = tmp_path / "t.sqlite"
+    s = KeyframeStore.create(p, "cal1", "f")
+    s.set_meta("schema_version", "99")
+    s.close()
+    with pytest.raises(StoreError, match="newer"):
+        KeyframeStore.open(p, "cal1")
