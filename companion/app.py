@@ -35,6 +35,18 @@ from companion.vision.localizer import GroundFeatures, Localizer
 log = logging.getLogger("companion.app")
 
 
+class GroundLinkLike(Protocol):
+    """What the app needs of the ground link (companion.io.mqtt.GroundLink): never blocks flight."""
+
+    def publish_status(self, status: dict[str, Any]) -> None: ...
+
+    def publish_event(self, event: dict[str, Any]) -> None: ...
+
+    def commands(self) -> Any: ...
+
+    async def run(self) -> None: ...
+
+
 class FrameSource(Protocol):
     """Newest camera frame, or None when none arrived within `timeout_s`."""
 
@@ -120,7 +132,8 @@ class App:
                  clock: Callable[[], float] = time.monotonic, record_dir: Path | None = None,
                  exit_when_done: bool = False, frame_hook: Callable[[dict[str, Any]], None] | None = None,
                  commands: asyncio.Queue[Command] | None = None, status_hook: Callable[[dict[str, Any]], None] | None = None,
-                 watchdog: Callable[[], None] | None = None, max_duration_s: float | None = None) -> None:
+                 watchdog: Callable[[], object] | None = None, max_duration_s: float | None = None,
+                 ground_link: GroundLinkLike | None = None) -> None:
         self.cfg = cfg
         self.vehicle = vehicle
         self.frames = frames
@@ -134,6 +147,7 @@ class App:
         self.status_hook = status_hook
         self.watchdog = watchdog
         self.max_duration_s = max_duration_s
+        self.ground_link = ground_link
         self.commands: asyncio.Queue[Command] = commands or asyncio.Queue(maxsize=16)
         self.machine = LandingMachine(cfg)
         self.result = RunResult()
@@ -168,6 +182,9 @@ class App:
                 readers = [tg.create_task(self._range_task(), name="rangefinder")]
                 if isinstance(self.frames, NewestFrame):
                     readers.append(tg.create_task(self.frames.pump(), name="camera"))
+                if self.ground_link is not None:
+                    readers.append(tg.create_task(self._ground_link_task(), name="ground-link"))
+                    readers.append(tg.create_task(self._command_task(), name="ground-commands"))
                 ctl = tg.create_task(self._control_loop(), name="control")
                 ctl.add_done_callback(lambda _t: self._stop.set())
                 await self._stop.wait()
@@ -226,6 +243,45 @@ class App:
         if store.meta("landing_active") == "1":
             self.commands.put_nowait(Command.START)
         log.info("resumed %d keyframes from %s", len(feats), self.store_path)
+
+    async def _ground_link_task(self) -> None:
+        assert self.ground_link is not None
+        try:
+            await self.ground_link.run()
+        except CompanionError as e:  # the ground link never takes the flight down with it
+            log.error("ground link stopped: %s", e)
+
+    async def _command_task(self) -> None:
+        assert self.ground_link is not None
+        async for c in self.ground_link.commands():
+            name = getattr(c, "cmd", "")
+            if name == "start":
+                self._offer_command(Command.START)
+            elif name == "abort":
+                self._offer_command(Command.ABORT)
+            elif name == "clear-teach":
+                self._clear_teach()
+
+    def _offer_command(self, cmd: Command) -> None:
+        try:
+            self.commands.put_nowait(cmd)
+        except asyncio.QueueFull:
+            log.warning("command %s dropped: queue full", cmd.value)
+
+    def _clear_teach(self) -> None:
+        """Forget the stored teach, but never while the app has (or is about to have) control."""
+        if self.machine.state in ACTIVE or self.machine.state is LandingState.ASCEND_RECORD:
+            log.warning("clear-teach refused in %s", self.machine.state.value)
+            return
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+        for suffix in ("", "-wal", "-shm"):
+            Path(str(self.store_path) + suffix).unlink(missing_ok=True)
+        self.features = {}
+        self.teach = None
+        self.machine.set_teach(None)
+        log.info("teach cleared")
 
     async def _range_task(self) -> None:
         async for r in self.rangefinder.ranges():
@@ -368,6 +424,11 @@ class App:
                 self._fault = f"setpoint failed: {e}"
         if self.status_hook is not None:
             self.status_hook(dict(out.info))
+        if self.ground_link is not None:
+            self.ground_link.publish_status({k: v for k, v in out.info.items()})
+            if tr is not None:
+                self.ground_link.publish_event({"from": tr.prev.value, "to": tr.next.value, "event": tr.event.name,
+                                                "detail": tr.detail})
 
     async def _action(self, action: Action) -> None:
         to = self.cfg.vehicle.command_timeout_s

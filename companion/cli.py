@@ -11,6 +11,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("companion.cli_config", "validate a configuration file and print the effective config"),
     "render": ("companion.sim.render_cli", "save what the downward camera sees at one pose"),
+    "run": ("companion.cli_run", "run the companion service (real vehicle, camera and rangefinder)"),
     "replay": ("companion.cli_replay", "rerun the vision pipeline on recorded flights; failed-localisation rate"),
     "sim": ("companion.cli_sim", "fly a complete simulated precision landing (or --trials N of them)"),
 }

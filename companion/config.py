@@ -86,9 +86,10 @@ class TeachConfig(Section):
 class ControlConfig(Section):
     """PI position control and descent profile (thesis §3.5)."""
 
-    kp: float = P(0.8, "proportional gain: velocity per metre of position error", "1/s", ge=0.0, le=10.0)
-    ki: float = P(0.08, "integral gain", "1/s²", ge=0.0, le=5.0)
+    kp: float = P(1.0, "proportional gain: velocity per metre of position error", "1/s", ge=0.0, le=10.0)
+    ki: float = P(0.3, "integral gain", "1/s²", ge=0.0, le=5.0)
     integral_limit_m_s: float = P(0.3, "anti-windup bound of the integral term", "m/s", ge=0.0, le=5.0)
+    integral_zone_m: float = P(0.3, "the integral only accumulates while the error is below this (no windup on the approach)", "m", gt=0.0, le=10.0)
     max_speed_m_s: float = P(2.0, "largest horizontal speed command", "m/s", gt=0.0, le=15.0)
     max_speed_per_m: float = P(0.4, "horizontal speed limit per metre of height (slower near the ground)", "1/s", gt=0.0, le=5.0)
     min_speed_limit_m_s: float = P(0.3, "horizontal speed limit never goes below this", "m/s", gt=0.0, le=5.0)
@@ -101,7 +102,7 @@ class ControlConfig(Section):
     align_threshold_m: float = P(0.05, "error below which the hold counts as aligned", "m", gt=0.0, le=2.0)
     align_frames: int = P(8, "consecutive aligned frames needed to start the final descent", "count", ge=1, le=200)
     visual_below_hold: bool = P(True, "keep visual guidance below the hold height while keyframes allow it", "")
-    final_visual_min_m: float = P(0.35, "visual guidance ends at this height; below it the descent is blind", "m", ge=0.0, le=5.0)
+    final_visual_min_m: float = P(0.25, "visual guidance ends at this height; below it the descent is blind", "m", ge=0.0, le=5.0)
     height_kp: float = P(1.0, "height hold gain", "1/s", ge=0.0, le=10.0)
     return_speed_m_s: float = P(2.0, "speed of the RETURN leg flown on the state estimate", "m/s", gt=0.0, le=15.0)
     return_arrive_m: float = P(0.5, "RETURN ends within this distance of the landing start point", "m", gt=0.0, le=10.0)

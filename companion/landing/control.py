@@ -34,8 +34,10 @@ class PositionController:
         dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
         self.t_last = t
         limit = self.speed_limit(height_m)
-        p = c.kp * np.asarray(error_ne, dtype=float)
-        self.integral = self.integral + c.ki * np.asarray(error_ne, dtype=float) * dt
+        e = np.asarray(error_ne, dtype=float)
+        p = c.kp * e
+        if float(np.hypot(*e)) < c.integral_zone_m:  # integral separation: no windup on the approach
+            self.integral = self.integral + c.ki * e * dt
         n = float(np.hypot(*self.integral))
         if n > c.integral_limit_m_s:  # anti-windup: bound the integral term itself
             self.integral *= c.integral_limit_m_s / n
@@ -44,7 +46,8 @@ class PositionController:
         if speed > limit:
             v *= limit / speed
             # conditional integration: do not let the integral grow while saturated
-            self.integral -= c.ki * np.asarray(error_ne, dtype=float) * dt
+            if float(np.hypot(*e)) < c.integral_zone_m:
+                self.integral -= c.ki * e * dt
         return v
 
 

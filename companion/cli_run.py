@@ -1,0 +1,94 @@
+"""`companion run --config FILE`: the service entry point on the companion computer.
+
+Wires the real adapters (MAVSDK vehicle, OpenCV camera, SF30 or DISTANCE_SENSOR rangefinder, optional
+MQTT ground link) to the app; tells systemd READY once the autopilot answers and feeds its watchdog
+only while the control loop is healthy. SIGTERM mid-landing hands the vehicle to the autopilot's LAND,
+then exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from companion.app import App, NewestFrame
+from companion.config import Config, ConfigError, load_config
+from companion.ports import CompanionError, Rangefinder
+
+log = logging.getLogger("companion")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+async def serve(cfg: Config) -> int:
+    from companion.io import sdnotify
+    from companion.io.capture import OpenCVCamera
+    from companion.io.mavlink_rangefinder import MavlinkRangefinder
+    from companion.io.mavsdk_vehicle import MavsdkVehicle
+    from companion.io.sf30 import SF30Rangefinder
+    from companion.vision.camera import calibration_hash, load_camera
+    from companion.vision.localizer import Localizer
+
+    camera_model = load_camera(cfg.camera.calibration)
+    vehicle = MavsdkVehicle(cfg.vehicle)
+    camera = OpenCVCamera(cfg.camera)
+    rangefinder: Rangefinder = SF30Rangefinder(cfg.rangefinder) if cfg.rangefinder.kind == "sf30" \
+        else MavlinkRangefinder(vehicle, cfg.rangefinder)
+    link: Any = None
+    if cfg.mqtt.enabled:
+        from companion.io.mqtt import GroundLink
+        link = GroundLink(cfg.mqtt)
+    store = Path(cfg.teach.store_dir) / "teach.sqlite"
+    records = Path(cfg.record.dir) / time.strftime("%Y%m%d-%H%M%S")
+    app = App(cfg, vehicle=vehicle, frames=NewestFrame(camera), rangefinder=rangefinder,
+              localizer=Localizer(camera_model, cfg.vision), store_path=store,
+              calibration_hash=calibration_hash(camera_model), record_dir=records, ground_link=link,
+              watchdog=sdnotify.notify_watchdog)
+    loop = asyncio.get_running_loop()
+    stopping = asyncio.Event()
+
+    def on_term() -> None:
+        if not stopping.is_set():
+            stopping.set()
+            log.warning("SIGTERM: handing any landing to the autopilot, then exiting")
+            sdnotify.notify_stopping()
+            loop.create_task(app.shutdown_landing())  # noqa: RUF006 - the app's own run() awaits the stop
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, on_term)
+    sdnotify.notify_ready("connecting")
+    code = 0
+    try:
+        result = await app.run()
+        log.info("stopped in %s", result.final_state)
+    except* CompanionError as eg:
+        for e in eg.exceptions:
+            log.error("%s", e)
+        code = 1
+    finally:
+        with contextlib.suppress(CompanionError, TimeoutError):
+            await vehicle.close()
+        await camera.close()
+        await rangefinder.close()
+    return code
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 1
+    return asyncio.run(serve(cfg))

@@ -1,0 +1,78 @@
+"""PI controller and the EKF-bias estimator with its innovation gate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.config import ControlConfig
+from companion.landing.control import PositionController, height_hold
+from companion.landing.estimator import BiasEstimator, Judgement
+
+
+def test_pi_converges_on_a_velocity_tracking_vehicle_with_constant_disturbance() -> None:
+    pc = PositionController(ControlConfig())
+    x = np.array([2.0, -1.0])
+    disturbance = np.array([0.15, 0.0])  # imperfect velocity tracking in wind
+    v = np.zeros(2)
+    for i in range(600):
+        cmd = pc.update(i * 0.05, -x, 5.0)
+        v += (cmd + disturbance - v) * 0.05 / 0.3
+        x = x + v * 0.05
+    assert float(np.hypot(*x)) < 0.02  # the integral removes the steady offset
+
+
+def test_pi_integral_does_not_wind_up_on_the_approach() -> None:
+    pc = PositionController(ControlConfig())
+    for i in range(100):
+        pc.update(i * 0.05, np.array([3.0, 0.0]), 8.0)  # far away: outside the integral zone
+    assert float(np.hypot(*pc.integral)) == 0.0
+
+
+def test_pi_speed_is_limited_by_height() -> None:
+    c = ControlConfig()
+    pc = PositionController(c)
+    v = pc.update(0.0, np.array([10.0, 0.0]), 1.0)
+    assert float(np.hypot(*v)) == pytest.approx(max(c.min_speed_limit_m_s, c.max_speed_per_m * 1.0))
+    v = pc.update(0.05, np.array([10.0, 0.0]), 50.0)
+    assert float(np.hypot(*v)) == pytest.approx(c.max_speed_m_s)
+
+
+def test_height_hold_sign_and_limit() -> None:
+    assert height_hold(1.0, 2.0, 1.0, 0.5) == 0.5  # too high: descend (NED down positive)
+    assert height_hold(1.0, 0.8, 1.0, 0.5) == pytest.approx(-0.2)
+
+
+def test_estimator_tracks_bias_and_gates_outliers() -> None:
+    be = BiasEstimator(gate_sigma=4.0, gate_min_m=0.15, reject_limit=6)
+    true_bias = np.array([1.5, -2.0])
+    rng = np.random.default_rng(0)
+    for i in range(50):
+        ekf = np.array([0.1 * i, 0.0])
+        vis = ekf - true_bias + rng.normal(0, 0.01, 2)
+        assert be.update(i * 0.07, ekf, vis, 1e-4, 0.8).accepted
+    pos = be.position(np.array([0.0, 0.0]))
+    assert pos is not None and np.allclose(pos, -true_bias, atol=0.03)
+    r = be.update(3.6, np.zeros(2), -true_bias + np.array([2.0, 0.0]), 1e-4, 0.9)
+    assert not r.accepted  # one wrong fix never moves the estimate
+    pos2 = be.position(np.zeros(2))
+    assert pos2 is not None and np.allclose(pos2, pos)
+
+
+def test_estimator_reinitialises_after_persistent_disagreement() -> None:
+    be = BiasEstimator(reject_limit=3, reinit_consensus=0.5)
+    be.update(0.0, np.zeros(2), np.zeros(2), 1e-4, 0.9)
+    results = [be.update(0.1 * i, np.zeros(2), np.array([3.0, 0.0]), 1e-4, 0.9) for i in range(1, 4)]
+    assert [r.accepted for r in results] == [False, False, True] and results[-1].reinitialised
+    weak = BiasEstimator(reject_limit=1, reinit_consensus=0.5)
+    weak.update(0.0, np.zeros(2), np.zeros(2), 1e-4, 0.9)
+    assert not weak.update(0.1, np.zeros(2), np.array([3.0, 0.0]), 1e-4, 0.35).accepted
+
+
+def test_judgement_ages() -> None:
+    be = BiasEstimator()
+    assert be.judgement(0.0, 1.0, 5.0) is Judgement.NEVER_SEEN
+    be.update(10.0, np.zeros(2), np.zeros(2), 1e-4, 0.9)
+    assert be.judgement(10.5, 1.0, 5.0) is Judgement.FOUND
+    assert be.judgement(12.0, 1.0, 5.0) is Judgement.RECENTLY_LOST
+    assert be.judgement(16.0, 1.0, 5.0) is Judgement.LOST
