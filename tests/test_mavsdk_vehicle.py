@@ -19,14 +19,14 @@ from typing import Any
 import pytest
 
 pytest.importorskip("mavsdk")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from companion.config import RangefinderConfig, VehicleConfig  # noqa: E402
-from companion.io import ardupilot_modes as modes  # noqa: E402
-from companion.io.mavlink_rangefinder import MavlinkRangefinder  # noqa: E402
-from companion.io.mavsdk_vehicle import MavsdkVehicle, chunk_text  # noqa: E402
-from companion.ports import Vehicle, VehicleError  # noqa: E402
-from companion.types import FlightMode, Severity  # noqa: E402
+from companion.config import RangefinderConfig, VehicleConfig
+from companion.io import ardupilot_modes as modes
+from companion.io.mavlink_rangefinder import MavlinkRangefinder
+from companion.io.mavsdk_vehicle import MavsdkVehicle, chunk_text
+from companion.ports import Vehicle, VehicleError
+from companion.types import FlightMode, Severity
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -230,7 +230,8 @@ async def test_connect_reads_telemetry_and_requests_rates(rig: tuple[FakeArduCop
     assert isinstance(v, Vehicle)
     s = v.state()
     assert s is not None
-    assert s.armed and s.in_air is True or await _settle_in_air(v)
+    assert s.armed
+    await _settle_in_air(v)
     assert s.mode is FlightMode.LOITER and v.mode_name == "LOITER"
     assert (s.position.north, s.position.east, s.position.down) == pytest.approx(peer.position, abs=1e-5)
     assert (s.velocity.north, s.velocity.east, s.velocity.down) == pytest.approx(peer.velocity, abs=1e-5)
@@ -329,7 +330,7 @@ async def test_commands_refused_or_unanswered(rig: tuple[FakeArduCopter, MavsdkV
     assert time.monotonic() - t < 1.5
     with pytest.raises(VehicleError, match="no mode"):
         await v.set_mode(FlightMode.TAKEOFF)
-    peer.acks[400] = ACCEPTED
+    peer.acks[400] = peer.acks[176] = ACCEPTED
     await v.arm()
     assert v.state().armed  # type: ignore[union-attr]
     await v.takeoff(4.0)
@@ -348,7 +349,7 @@ async def test_link_loss_mid_landing(rig: tuple[FakeArduCopter, MavsdkVehicle]) 
     assert first.mode is FlightMode.GUIDED
     peer.silent = True
     t_loss = time.monotonic()
-    with pytest.raises(VehicleError, match="link .* lost"):
+    with pytest.raises(VehicleError, match=r"link .* lost"):
         async with asyncio.timeout(2.0):
             while True:
                 await anext(states)
@@ -383,6 +384,7 @@ async def test_pilot_mode_change_releases_control(rig: tuple[FakeArduCopter, Mav
     with pytest.raises(VehicleError, match="control lost"):
         await v.send_velocity(0.2, 0.0, 0.4, 0.0)
     await v.release_control(FlightMode.LAND)  # the app's fallback must not override the pilot
+    await v.release_control(None)
     await asyncio.sleep(0.3)
     assert peer.commands(176, t) == []
     assert peer.custom_mode == 2
@@ -463,3 +465,16 @@ async def test_no_autopilot_times_out() -> None:
         await v.connect()
     assert time.monotonic() - t < 3.0
     await v.close()
+
+
+async def test_refused_rate_requests_are_not_fatal() -> None:
+    port = free_udp_port()
+    peer = FakeArduCopter(port, acks={511: 3}).start()  # MAV_RESULT_UNSUPPORTED for every rate request
+    v = MavsdkVehicle(vehicle_config(port))
+    try:
+        await v.connect()  # telemetry flows anyway, so the link is usable
+        assert {"DISTANCE_SENSOR", "MISSION_CURRENT", "HOME_POSITION"} <= set(v.stats.rate_requests_refused)
+        assert v.state() is not None
+    finally:
+        await v.close()
+        peer.stop()

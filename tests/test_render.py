@@ -153,6 +153,7 @@ def test_box_objects_and_height(fisheye, default_world) -> None:
         w.move_object("nothing", 0, 0, 0)
 
 
+@pytest.mark.slow
 def test_patches_change_height_and_image(fisheye) -> None:
     w = World.from_file(ROOT / "config" / "worlds" / "patio.toml")
     step, pit = w.patches["step"], w.patches["pit"]
@@ -193,7 +194,7 @@ def test_world_files_are_validated(tmp_path: Path) -> None:
         parse_world({**base, "box": [{"name": "b", "north": 0, "east": 0}, {"name": "b", "north": 1, "east": 0}]})
     bad = tmp_path / "w.toml"
     bad.write_text('[site]\nimage = "nope.png"\ngsd_m_per_px = 0.01\n')
-    with pytest.raises(WorldError, match="nope.png"):
+    with pytest.raises(WorldError, match=r"nope\.png"):
         World.from_file(bad)
     bad.write_text("[site\n")
     with pytest.raises(WorldError, match="cannot read"):

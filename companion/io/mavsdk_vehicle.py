@@ -71,6 +71,8 @@ MSG_EXTENDED_SYS_STATE = 245
 #: SET_POSITION_TARGET type_mask: ignore position (1|2|4), acceleration (64|128|256) and yaw (1024)
 VELOCITY_YAW_RATE_MASK = 1 | 2 | 4 | 64 | 128 | 256 | 1024
 STATUSTEXT_CHUNK = 50
+#: close() waits this long for MAVSDK calls still running in executor threads
+CLOSE_WAIT_S = 8.0
 NAMED_VALUE_NAME_MAX = 10
 
 MAV_RESULT_NAMES = {
@@ -195,6 +197,7 @@ class MavsdkVehicle:
         self._util: Any = None
         self._param: Any = None
         self._tasks: set[asyncio.Task[None]] = set()
+        self._inflight: set[asyncio.Future[Any]] = set()
         self._closed = False
         # telemetry
         self._autopilot = -1
@@ -325,9 +328,15 @@ class MavsdkVehicle:
             with contextlib.suppress(BaseException):
                 await task
         self._tasks.clear()
+        if self._inflight:
+            await asyncio.wait(set(self._inflight), timeout=CLOSE_WAIT_S)
         if self._sdk is not None:
             sdk, self._sdk = self._sdk, None
-            sdk.destroy()
+            if self._inflight:
+                log.error("%d MAVSDK calls still pending after %.0f s: the core is left running",
+                          len(self._inflight), CLOSE_WAIT_S)
+            else:
+                sdk.destroy()
         self._link_ok = False
 
     # ------------------------------------------------------------------ telemetry
@@ -525,14 +534,22 @@ class MavsdkVehicle:
     # ------------------------------------------------------------------ bounded calls
 
     async def _bounded(self, what: str, aw: Awaitable[T], timeout_s: float) -> T:
-        """Await with a timeout; MAVSDK errors and timeouts become VehicleError naming `what`."""
+        """Await with a timeout; MAVSDK errors and timeouts become VehicleError naming `what`.
+
+        MAVSDK's blocking calls run in executor threads that cannot be interrupted; a call that
+        times out here keeps running until MAVSDK's own timeout ends it, and close() waits for it
+        (destroying the core under a pending call leaves that thread blocked for good).
+        """
         from mavsdk import MavsdkError
 
+        task: asyncio.Future[T] = asyncio.ensure_future(aw)
+        self._inflight.add(task)
+        task.add_done_callback(_forget(self._inflight))
+        done, _ = await asyncio.wait({task}, timeout=max(timeout_s, 0.0))
+        if not done:
+            raise VehicleError(f"{what}: no answer within {timeout_s:.1f} s")
         try:
-            async with asyncio.timeout(max(timeout_s, 0.0)):
-                return await aw
-        except TimeoutError:
-            raise VehicleError(f"{what}: no answer within {timeout_s:.1f} s") from None
+            return task.result()
         except MavsdkError as e:
             raise VehicleError(f"{what}: {_mavsdk_reason(e)}") from None
 
@@ -571,26 +588,32 @@ class MavsdkVehicle:
         await self._bounded(what, aw, self.config.command_timeout_s)
 
     async def _configure_rates(self) -> None:
+        """Request the stream rates (all at once, so the whole takes at most one command timeout).
+
+        A refused request is logged, not fatal: the autopilot may stream the message anyway
+        (ArduPilot SRn_ parameters, PX4 MAVLink modes), and connect() checks that telemetry flows.
+        """
         cfg = self.config
-        calls: list[tuple[str, Awaitable[Any]]] = [
-            ("ATTITUDE", self._tel.set_rate_attitude_euler(cfg.telemetry_rate_hz)),
-            ("LOCAL_POSITION_NED", self._tel.set_rate_position_velocity_ned(cfg.telemetry_rate_hz)),
-            ("EXTENDED_SYS_STATE", self._tel.set_rate_landed_state(cfg.status_rate_hz)),
+        requests: list[tuple[str, Awaitable[Any]]] = [
+            ("ATTITUDE", self._action_call("set ATTITUDE rate", self._tel.set_rate_attitude_euler(
+                cfg.telemetry_rate_hz))),
+            ("LOCAL_POSITION_NED", self._action_call("set LOCAL_POSITION_NED rate",
+                                                     self._tel.set_rate_position_velocity_ned(cfg.telemetry_rate_hz))),
+            ("EXTENDED_SYS_STATE", self._action_call("set EXTENDED_SYS_STATE rate",
+                                                     self._tel.set_rate_landed_state(cfg.status_rate_hz))),
+            ("DISTANCE_SENSOR", self.set_message_rate(MSG_DISTANCE_SENSOR, cfg.rangefinder_rate_hz,
+                                                      "DISTANCE_SENSOR")),
+            ("MISSION_CURRENT", self.set_message_rate(MSG_MISSION_CURRENT, cfg.status_rate_hz, "MISSION_CURRENT")),
+            ("HOME_POSITION", self.set_message_rate(MSG_HOME_POSITION, min(cfg.status_rate_hz, 1.0),
+                                                    "HOME_POSITION")),
         ]
-        for name, aw in calls:
-            try:
-                await self._action_call(f"set {name} rate", aw)
-            except VehicleError as e:
+        results = await asyncio.gather(*(aw for _, aw in requests), return_exceptions=True)
+        for (name, _), res in zip(requests, results, strict=True):
+            if isinstance(res, VehicleError):
                 self.stats.rate_requests_refused.append(name)
-                log.warning("%s", e)
-        for name, msg_id, hz in (("DISTANCE_SENSOR", MSG_DISTANCE_SENSOR, cfg.rangefinder_rate_hz),
-                                 ("MISSION_CURRENT", MSG_MISSION_CURRENT, cfg.status_rate_hz),
-                                 ("HOME_POSITION", MSG_HOME_POSITION, min(cfg.status_rate_hz, 1.0))):
-            try:
-                await self.set_message_rate(msg_id, hz, name)
-            except VehicleError as e:
-                self.stats.rate_requests_refused.append(name)
-                log.warning("%s", e)
+                log.warning("%s", res)
+            elif isinstance(res, BaseException):
+                raise res
 
     async def set_message_rate(self, message_id: int, rate_hz: float, name: str = "") -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL for one message (rate 0 stops it)."""
@@ -672,10 +695,16 @@ class MavsdkVehicle:
         self._require_link("send setpoint")
         await self._send_setpoint(self._setpoint)
 
-    async def release_control(self, mode: FlightMode) -> None:
-        """Stop the stream and switch to `mode` - unless someone else already changed the mode."""
+    async def release_control(self, mode: FlightMode | None) -> None:
+        """Stop the stream and switch to `mode` (None: leave the mode as it is).
+
+        If someone else (pilot, failsafe) changed the mode while the adapter held control, the mode is
+        left alone whatever `mode` says: the pilot always wins.
+        """
         await self._stop_streaming()
         self._in_control = False
+        if mode is None:
+            return
         if self._control_lost_to is not None:
             log.info("not switching to %s: the mode was changed to %s while in control", mode.value,
                      self._mode.name)
@@ -809,6 +838,15 @@ class MavsdkVehicle:
                 raise
             await self._bounded(f"set {name}", self._param.set_param_int(name, int(value)),
                                 self.config.command_timeout_s)
+
+
+def _forget(pending: set[asyncio.Future[Any]]) -> Callable[[asyncio.Future[Any]], None]:
+    def done(fut: asyncio.Future[Any]) -> None:
+        pending.discard(fut)
+        if not fut.cancelled():
+            fut.exception()  # retrieved: a late failure of an abandoned call is not an error here
+
+    return done
 
 
 def _mavsdk_reason(e: Exception) -> str:

@@ -30,7 +30,7 @@ from companion.vision.camera import CameraModel, load_camera
 class Fault:
     """A scripted fault: `kind` happens when the landing state is `state` (or at sim time `t`)."""
 
-    kind: str  # "camera_stall", "range_stall", "pilot_mode", "gust", "kill_app"
+    kind: str  # "camera_stall", "range_stall", "pilot_mode", "gust", "kill_app", "corrupt_store"
     t: float | None = None
     state: str | None = None
     below_m: float | None = None  # and the vehicle is below this height
@@ -166,9 +166,10 @@ class SimHarness:
             if f.kind == "pilot_mode" and self.vehicle.mode is FlightMode.GUIDED:
                 self.vehicle.set_mode(FlightMode.LOITER)
                 self.fault_log.append(tag)
-            elif f.kind == "gust":
-                self.vehicle.vel[:2] += np.array([math.cos(f.value), math.sin(f.value)]) * 4.0 / self.fps
-                if tag not in self.fault_log[-1:]:
+            elif f.kind == "gust":  # an external push of `value` m/s² from a seeded direction
+                ang = float(np.random.default_rng(self.sc.seed + 5).uniform(0, 2 * math.pi))
+                self.vehicle.vel[:2] += np.array([math.cos(ang), math.sin(ang)]) * f.value / self.fps
+                if not self.fault_log or not self.fault_log[-1].startswith("gust"):
                     self.fault_log.append(tag)
         return kinds
 

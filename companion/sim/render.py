@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -25,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.geometry import R_BODY_CAM, r_world_cam
 from companion.sim.world import Box, Patch, World
-from companion.vision.camera import CameraModel
+from companion.vision.camera import CameraModel, calibration_hash
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -79,52 +80,22 @@ class Renderer:
         self.lod_bias = float(lod_bias)
         self._frame = 0
         H, W = camera.height, camera.width
-        mask = camera.valid_mask()
-        self.mask = mask
-        flat = np.flatnonzero(mask.ravel())
-        n = flat.size
-        rows = -(-n // _COLS)
-        self._n = n
-        self._rows = rows
-        pad_idx = np.concatenate([flat, np.full(rows * _COLS - n, flat[-1])])
-        self._flat = pad_idx
-        vv, uu = np.divmod(pad_idx, W)
-        px = np.stack([uu, vv], axis=1).astype(np.float64)
-        rays, _ = camera.unproject(px)
-        self._rays64 = rays
-        self._rays = rays.astype(np.float32).reshape(rows, _COLS, 3)
-        # angular size of a pixel: largest singular value of d(ray)/d(pixel)
-        ru, _ = camera.unproject(px + [0.5, 0.0])
-        rl, _ = camera.unproject(px - [0.5, 0.0])
-        rd, _ = camera.unproject(px + [0.0, 0.5])
-        rt, _ = camera.unproject(px - [0.0, 0.5])
-        ju, jv = ru - rl, rd - rt
-        a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
-        lam = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
-        self._alpha = np.sqrt(lam).astype(np.float32).reshape(rows, _COLS)
-        # packed index image and the nearest-neighbour unpack map
-        index = np.full(H * W, -1, np.int64)
-        index[flat] = np.arange(n)
-        self._index = index.reshape(H, W)
-        ux = np.where(index >= 0, index % _COLS, -1).astype(np.int16)
-        uy = np.where(index >= 0, index // _COLS, -1).astype(np.int16)
-        self._unpack = np.ascontiguousarray(np.stack([ux, uy], axis=1).reshape(H, W, 2))
-        # vignetting (cos^4-like falloff with the angle from the optical axis) as a uint8 gain map
-        theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
-        tmax = float(theta[:n].max()) if n else 1.0
-        self._theta_img = np.zeros(H * W, np.float32)
-        self._theta_img[flat] = theta[:n]
-        self._theta_img = self._theta_img.reshape(H, W)
-        self._theta_max = tmax
+        pre = _precompute(camera)
+        self.mask = pre["mask"]
+        self._n, self._rows = pre["n"], pre["rows"]
+        self._rays64, self._rays, self._alpha = pre["rays64"], pre["rays"], pre["alpha"]
+        self._index, self._unpack = pre["index"], pre["unpack"]
+        self._theta_img, self._theta_max = pre["theta_img"], pre["theta_max"]
+        self._pre = pre
         self._vig: U8 | None = None
         self._vig_strength = -1.0
+        mask = self.mask
         # seeded noise bank (standard normal), zero outside the lens; cropped at a random offset per frame
         rng = np.random.default_rng([self.seed, 0x5EED])
         self._bank_pad = 48
-        bank = rng.standard_normal((H + self._bank_pad, W + self._bank_pad)).astype(np.float32)
-        self._bank = bank
-        self._mask_f = mask.astype(np.float32)
-        self._flows: tuple[F32, F32, F32] | None = None
+        bank = rng.standard_normal((H + self._bank_pad, W + self._bank_pad)) * 16.0  # 1/16 grey level units
+        self._bank = np.clip(np.rint(bank), -32000, 32000).astype(np.int16)
+        self._mask_u8 = mask.astype(np.uint8)
 
     # ------------------------------------------------------------------------------ public
     def render(self, position_ned: ArrayLike, roll: float, pitch: float, yaw: float,
@@ -208,27 +179,31 @@ class Renderer:
         return packed, dz
 
     # ------------------------------------------------------------------------------ objects
-    def _rect_pixels(self, corners_ned: F64, R: F64, pos: F64) -> NDArray[np.int64]:
-        """Packed indices of lens pixels inside the projected bounding rectangle of some 3-D points."""
+    def _rect_pixels(self, points_ned: F64, R: F64, pos: F64) -> NDArray[np.int64]:
+        """Packed indices of lens pixels inside the projected convex hull of points sampled on an object
+        (dilated a little; extended when part of the object lies outside the field of view)."""
         cam = self.camera
-        p_cam = (corners_ned - pos) @ R
-        uv, ok = cam.project(p_cam)
-        H, W = cam.height, cam.width
+        uv, ok = cam.project((points_ned - pos) @ R)
         if not ok.any():
-            # the object may still cover the view (camera right above it) or lie outside it
-            if not (p_cam[:, 2] > 0).any():
-                return np.zeros(0, np.int64)
-            r0, r1, c0, c1 = 0, H, 0, W
-        elif not ok.all():
-            r0, r1, c0, c1 = 0, H, 0, W
-        else:
-            c0 = max(0, int(math.floor(uv[:, 0].min())) - 3)
-            c1 = min(W, int(math.ceil(uv[:, 0].max())) + 4)
-            r0 = max(0, int(math.floor(uv[:, 1].min())) - 3)
-            r1 = min(H, int(math.ceil(uv[:, 1].max())) + 4)
+            return np.zeros(0, np.int64)
+        H, W = cam.height, cam.width
+        pts = uv[ok]
+        c0, c1 = pts[:, 0].min(), pts[:, 0].max()
+        r0, r1 = pts[:, 1].min(), pts[:, 1].max()
+        grow = 6.0 if ok.all() else 6.0 + 0.25 * max(c1 - c0, r1 - r0, 40.0)
+        c0, r0 = max(0, int(c0 - grow)), max(0, int(r0 - grow))
+        c1, r1 = min(W, int(c1 + grow) + 1), min(H, int(r1 + grow) + 1)
         if r1 <= r0 or c1 <= c0:
             return np.zeros(0, np.int64)
-        idx = self._index[r0:r1, c0:c1].ravel()
+        region = self._index[r0:r1, c0:c1]
+        if ok.all():
+            hull = cv2.convexHull((pts - [c0, r0]).astype(np.float32)).astype(np.int32)
+            m = np.zeros(region.shape, np.uint8)
+            cv2.fillConvexPoly(m, hull, 1)
+            m = cv2.dilate(m, np.ones((7, 7), np.uint8))
+            idx = region[m.astype(bool)]
+        else:
+            idx = region.ravel()
         return idx[idx >= 0]
 
     def _draw_objects(self, packed: U8, R: F64, pos: F64) -> None:
@@ -337,26 +312,28 @@ class Renderer:
         elif gain != 1.0:
             img = np.asarray(cv2.multiply(img, np.full_like(img, 255), scale=gain / 255.0), np.uint8)
         if e.noise_sigma > 0 or e.shot_noise > 0:
+            # per-pixel sigma (in 1/8 grey levels) from the signal, times a crop of the noise bank
             levels = np.arange(256, dtype=np.float64)
-            sig = np.sqrt((e.gain * e.noise_sigma) ** 2 + e.gain * e.shot_noise * levels).astype(np.float32)
-            sigma = cv2.LUT(img, sig.reshape(1, 256))
+            sig = np.sqrt((e.gain * e.noise_sigma) ** 2 + e.gain * e.shot_noise * levels) * 8.0
+            sigma = cv2.LUT(img, np.clip(np.rint(sig), 0, 255).astype(np.uint8).reshape(1, 256))
+            sigma = cv2.multiply(sigma, self._mask_u8)  # black stays black outside the lens
             H, W = img.shape
             oy, ox = rng.integers(0, self._bank_pad + 1, 2)
             noise = self._bank[oy:oy + H, ox:ox + W]
             if rng.random() < 0.5:
                 noise = noise[::-1]
-            n = cv2.multiply(np.ascontiguousarray(noise), sigma)
-            n = cv2.multiply(n, self._mask_f)
-            img = np.asarray(cv2.add(img.astype(np.float32), n), np.float32)
-            img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            n = cv2.multiply(np.ascontiguousarray(noise), sigma, scale=1.0 / 128.0, dtype=cv2.CV_16S)
+            img = np.asarray(cv2.add(img, n, dtype=cv2.CV_8U), np.uint8)
         return img
 
     def _unit_flows(self) -> tuple[F32, F32, F32]:
         """Image motion (px per rad) of every pixel for a unit rotation about each camera axis."""
-        if self._flows is None:
+        if "flows" not in self._pre:
             cam = self.camera
             H, W = cam.height, cam.width
-            vv, uu = np.mgrid[0:H, 0:W]
+            step = 4  # the flow fields are smooth: compute on a coarse grid, interpolate
+            vv, uu = np.mgrid[0:H + step:step, 0:W + step:step]
+            gh, gw = vv.shape
             px = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
             rays, ok = cam.unproject(px)
             eps = 1e-3
@@ -365,12 +342,14 @@ class Renderer:
                 wv = np.zeros(3)
                 wv[axis] = eps
                 # camera rotating by w: scene rays in the camera frame rotate by -w
-                moved = rays - np.cross(wv, rays)
-                uv, ok2 = cam.project(moved)
-                f = np.where((ok & ok2)[:, None], (uv - px) / eps, 0.0)
-                flows.append(f.astype(np.float32).reshape(H, W, 2))
-            self._flows = (flows[0], flows[1], flows[2])
-        return self._flows
+                uv, ok2 = cam.project(rays - np.cross(wv, rays))
+                f = np.where((ok & ok2)[:, None], (uv - px) / eps, 0.0).astype(np.float32).reshape(gh, gw, 2)
+                mx = (np.arange(W, dtype=np.float32) / step)[None, :].repeat(H, 0)
+                my = (np.arange(H, dtype=np.float32) / step)[:, None].repeat(W, 1)
+                flows.append(np.asarray(cv2.remap(f, mx, my, cv2.INTER_LINEAR), np.float32))
+            self._pre["flows"] = (flows[0], flows[1], flows[2])
+        flows_t: tuple[F32, F32, F32] = self._pre["flows"]
+        return flows_t
 
     def _motion_blur(self, img: U8, rates_frd: tuple[float, float, float], exposure_s: float) -> U8:
         w_cam = R_BODY_CAM.T @ np.asarray(rates_frd, np.float64)
@@ -397,6 +376,52 @@ class Renderer:
         return r
 
 
+_PRECOMPUTED: dict[str, dict[str, Any]] = {}
+
+
+def _precompute(camera: CameraModel) -> dict[str, Any]:
+    """Per-camera arrays (rays, pixel footprints, packing); computed once per calibration."""
+    key = f"{calibration_hash(camera)}:{camera.width}x{camera.height}"
+    if key in _PRECOMPUTED:
+        return _PRECOMPUTED[key]
+    H, W = camera.height, camera.width
+    mask = camera.valid_mask()
+    flat = np.flatnonzero(mask.ravel())
+    n = flat.size
+    if n == 0:
+        raise ValueError(f"camera {camera.name!r} has no valid pixels")
+    rows = -(-n // _COLS)
+    pad_idx = np.concatenate([flat, np.full(rows * _COLS - n, flat[-1])])
+    vv, uu = np.divmod(pad_idx, W)
+    px = np.stack([uu, vv], axis=1).astype(np.float64)
+    rays, _ = camera.unproject(px)
+    # angular size of a pixel: largest singular value of d(ray)/d(pixel) (forward differences)
+    ru, _ = camera.unproject(px + np.array([1.0, 0.0]))
+    rd, _ = camera.unproject(px + np.array([0.0, 1.0]))
+    ju, jv = ru - rays, rd - rays
+    a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
+    lam = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    index = np.full(H * W, -1, np.int64)
+    index[flat] = np.arange(n)
+    ux = np.where(index >= 0, index % _COLS, -1).astype(np.int16)
+    uy = np.where(index >= 0, index // _COLS, -1).astype(np.int16)
+    theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
+    theta_img = np.zeros(H * W, np.float32)
+    theta_img[flat] = theta[:n]
+    pre: dict[str, Any] = {
+        "mask": mask, "n": n, "rows": rows, "rays64": rays,
+        "rays": rays.astype(np.float32).reshape(rows, _COLS, 3),
+        "alpha": np.sqrt(lam).astype(np.float32).reshape(rows, _COLS),
+        "index": index.reshape(H, W),
+        "unpack": np.ascontiguousarray(np.stack([ux, uy], axis=1).reshape(H, W, 2)),
+        "theta_img": theta_img.reshape(H, W), "theta_max": float(theta[:n].max()),
+    }
+    if len(_PRECOMPUTED) > 4:
+        _PRECOMPUTED.pop(next(iter(_PRECOMPUTED)))
+    _PRECOMPUTED[key] = pre
+    return pre
+
+
 def atlas_gain(mean: float) -> float:
     """Scale that brings a box texture of this mean grey to a mid-grey paint (about 140)."""
     return 140.0 / max(mean, 1.0)
@@ -404,12 +429,10 @@ def atlas_gain(mean: float) -> float:
 
 def _box_points(n0: float, e0: float, yaw_deg: float, length: float, width: float, top: float,
                 bottom: float) -> F64:
-    """Corners and edge/face midpoints of an oriented box (NED; top/bottom are down coordinates)."""
+    """Points on the surface of an oriented box, 7 per edge (NED; top/bottom are down coordinates)."""
     c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-    pts = []
-    for a in (-0.5, 0.0, 0.5):
-        for b in (-0.5, 0.0, 0.5):
-            for z in (top, 0.5 * (top + bottom), bottom):
-                x, y = a * length, b * width
-                pts.append((n0 + c * x - s * y, e0 + s * x + c * y, z))
-    return np.array(pts)
+    g = np.linspace(-0.5, 0.5, 7)
+    a, b, z = np.meshgrid(g, g, np.linspace(top, bottom, 7), indexing="ij")
+    on_surface = (np.abs(a) == 0.5) | (np.abs(b) == 0.5) | (z == top) | (z == bottom)
+    x, y, z = a[on_surface] * length, b[on_surface] * width, z[on_surface]
+    return np.column_stack([n0 + c * x - s * y, e0 + s * x + c * y, z])

@@ -68,7 +68,8 @@ class MipAtlas:
 
     PAD = 1
 
-    def __init__(self, canvas: U8, max_level: int | None = None) -> None:
+    def __init__(self, canvas: U8, max_level: int | None = None, fine: U8 | None = None,
+                 fine_levels: int = 0) -> None:
         h, w = canvas.shape
         lmax = 0
         while (h % (2 ** (lmax + 2)) == 0 and w % (2 ** (lmax + 2)) == 0 and h >> (lmax + 1) >= 16
@@ -83,15 +84,20 @@ class MipAtlas:
         rows = self._row(lmax) + (h >> lmax) + pad + 1
         atlas = np.zeros((rows, w + 2 * pad + 1), np.uint8)
         level = canvas.astype(np.float32)
+        fine_level = fine.astype(np.float32) if fine is not None else None
         self.levels: list[U8] = []
         for L in range(lmax + 1):
-            lv = np.clip(np.rint(level), 0, 255).astype(np.uint8)
+            use = fine_level if fine_level is not None and fine_levels > L else level
+            lv = np.clip(np.rint(use), 0, 255).astype(np.uint8)
             self.levels.append(lv)
             y = self._row(L)
             padded = np.pad(lv, pad, mode="wrap")
             atlas[y - pad:y - pad + padded.shape[0], 0:padded.shape[1]] = padded
-            if L < lmax:  # 2x2 box filter keeps the period and the centroid of every feature
+            if lmax > L:  # 2x2 box filter keeps the period and the centroid of every feature
                 level = 0.25 * (level[0::2, 0::2] + level[1::2, 0::2] + level[0::2, 1::2] + level[1::2, 1::2])
+                if fine_level is not None:
+                    fl = fine_level
+                    fine_level = 0.25 * (fl[0::2, 0::2] + fl[1::2, 0::2] + fl[0::2, 1::2] + fl[1::2, 1::2])
         self.atlas: U8 = atlas
         # constants of the affine maps (see class docstring)
         self.cx1 = 0.5
@@ -114,7 +120,7 @@ class MipAtlas:
         return self._luts[key]
 
     def _row(self, level: int) -> int:
-        return int(round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level)))
+        return round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level))
 
     def coords(self, fx: F64, fy: F64, level: NDArray[np.integer[Any]]) -> tuple[F32, F32]:
         """Atlas coordinates of wrapped period fractions (fx, fy) ∈ [0, 1) at integer levels."""
@@ -141,6 +147,16 @@ class MipAtlas:
 
 # --------------------------------------------------------------------------------------- texture bake
 
+_ATLAS_CACHE: dict[tuple[Any, ...], MipAtlas] = {}
+
+
+def _cache_put(key: tuple[Any, ...], atlas: MipAtlas) -> None:
+    """Keep the few most recent atlases: worlds built from the same textures share them (read-only)."""
+    if len(_ATLAS_CACHE) >= 8:
+        _ATLAS_CACHE.pop(next(iter(_ATLAS_CACHE)))
+    _ATLAS_CACHE[key] = atlas
+
+
 def _read_gray(path: Path) -> U8:
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
@@ -150,16 +166,17 @@ def _read_gray(path: Path) -> U8:
     return np.asarray(img, np.uint8)
 
 
-def _feather(size: int, width: float, rng: np.random.Generator) -> F32:
+def _feather(dist: F32, width: float, rng: np.random.Generator) -> F32:
     """Patch alpha: 1 inside, smooth ramp to 0 over `width` px at a wobbly edge (no straight seams)."""
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    size = dist.shape[0]
     c = (size - 1) / 2.0
-    d = np.maximum(np.abs(xx - c), np.abs(yy - c))  # square distance from the centre
     wob = rng.normal(0, 1, (6, 6)).astype(np.float32)
-    wob = cv2.resize(wob, (size, size), interpolation=cv2.INTER_CUBIC) * (0.35 * width)
-    edge = (c - width) + wob
-    a = np.clip((edge + width - d) / width, 0.0, 1.0)
+    wob = cv2.resize(wob, (size, size), interpolation=cv2.INTER_CUBIC) * np.float32(0.35 * width)
+    a = np.clip((c - dist + wob) / np.float32(width), 0.0, 1.0)
     return np.asarray(a * a * (3 - 2 * a), np.float32)
+
+
+_BAKE_CACHE: dict[tuple[Any, ...], U8] = {}
 
 
 def bake_surface(tile: U8, src_gsd: float, out_gsd: float, size: int, seed: int,
@@ -169,48 +186,82 @@ def bake_surface(tile: U8, src_gsd: float, out_gsd: float, size: int, seed: int,
     Seams are feathered with wobbly edges and blended so the local contrast is kept (variance-
     preserving), so no patch border and no repetition of the source tile is visible.
     """
+    key = (hash(tile.tobytes()), tile.shape, src_gsd, out_gsd, size, seed, patch_m, rotate)
+    if key in _BAKE_CACHE:
+        return _BAKE_CACHE[key]
     rng = np.random.default_rng(seed)
     scale = src_gsd / out_gsd
     src = tile.astype(np.float32)
     if abs(scale - 1.0) > 1e-3:
         new = (max(8, round(tile.shape[1] * scale)), max(8, round(tile.shape[0] * scale)))
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC
-        src = cv2.resize(src, new, interpolation=interp)
+        src = np.asarray(cv2.resize(src, new, interpolation=interp), np.float32)
     sh, sw = src.shape
-    mean = float(src.mean())
+    mean = np.float32(src.mean())
     p = int(np.clip(round(patch_m / out_gsd), 64, min(sh, sw, size // 2)))
-    feather = max(4.0, p / 6.0)
-    step = int(p - 2 * feather)
-    canvas = np.full((size, size), mean, np.float32)
-    n = int(math.ceil(size / step))
+    feather = max(4.0, p / 8.0)
+    jitter = int(p // 16)
+    step = int(p - 2 * feather - 2 * jitter)  # neighbours always overlap beyond their feathered rims
+    # start from the (seamless) source tiled at a random offset, so no flat area can show through
+    reps = (-(-size // sh) + 1, -(-size // sw) + 1)
+    oy0, ox0 = int(rng.integers(0, sh)), int(rng.integers(0, sw))
+    canvas = np.ascontiguousarray(np.tile(src, reps)[oy0:oy0 + size, ox0:ox0 + size])
+    yy, xx = np.mgrid[0:p, 0:p].astype(np.float32)
+    c = (p - 1) / 2.0
+    dist = np.maximum(np.abs(xx - c), np.abs(yy - c)) + np.float32(feather)
+    n = math.ceil(size / step)
     order = [(i, j) for i in range(n) for j in range(n)]
     rng.shuffle(order)
+    half = p // 2
     for i, j in order:
-        cy = i * step + rng.integers(-step // 4, step // 4 + 1)
-        cx = j * step + rng.integers(-step // 4, step // 4 + 1)
-        ang = rng.uniform(0, 360) if rotate else 90.0 * rng.integers(0, 4)
+        cy = (i * step + int(rng.integers(-jitter, jitter + 1))) % size
+        cx = (j * step + int(rng.integers(-jitter, jitter + 1))) % size
+        ang = rng.uniform(0, 360) if rotate else 90.0 * int(rng.integers(0, 4))
         sx, sy = rng.uniform(0, sw), rng.uniform(0, sh)
-        m = cv2.getRotationMatrix2D(((p - 1) / 2, (p - 1) / 2), ang, 1.0)
-        m[:, 2] += [sx - (p - 1) / 2, sy - (p - 1) / 2]
+        m = cv2.getRotationMatrix2D((c, c), ang, 1.0)
+        m[:, 2] += np.array([sx - c, sy - c])
         patch = cv2.warpAffine(src, m, (p, p), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_WRAP)
         if rng.random() < 0.5:
             patch = patch[:, ::-1]
-        a = _feather(p, feather, rng)
-        rows = (np.arange(p) + cy - p // 2) % size
-        cols = (np.arange(p) + cx - p // 2) % size
-        cur = canvas[np.ix_(rows, cols)]
+        a = _feather(dist, feather, rng)
         norm = np.sqrt((1 - a) ** 2 + a * a)
-        canvas[np.ix_(rows, cols)] = mean + ((1 - a) * (cur - mean) + a * (patch - mean)) / norm
-    return np.clip(np.rint(canvas), 0, 255).astype(np.uint8)
+        y0, x0 = cy - half, cx - half
+        if y0 >= 0 and x0 >= 0 and y0 + p <= size and x0 + p <= size:
+            cur = canvas[y0:y0 + p, x0:x0 + p]
+            cur[...] = mean + ((1 - a) * (cur - mean) + a * (patch - mean)) / norm
+        else:  # the patch crosses the canvas border: wrap it (the canvas is periodic)
+            ix = np.ix_((np.arange(p) + y0) % size, (np.arange(p) + x0) % size)
+            cur = canvas[ix]
+            canvas[ix] = mean + ((1 - a) * (cur - mean) + a * (patch - mean)) / norm
+    out = canvas
+    res = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    if len(_BAKE_CACHE) > 6:
+        _BAKE_CACHE.pop(next(iter(_BAKE_CACHE)))
+    _BAKE_CACHE[key] = res
+    return res
+
+
+def _periodic_blur(c: F32, sigma_px: float) -> F32:
+    """Gaussian blur of a periodic image (done on a downscaled copy for large sigma)."""
+    f = 1
+    while sigma_px / (2 * f) >= 3.0 and c.shape[0] % (2 * f) == 0 and c.shape[1] % (2 * f) == 0:
+        f *= 2
+    small = cv2.resize(c, (c.shape[1] // f, c.shape[0] // f), interpolation=cv2.INTER_AREA) if f > 1 else c
+    sig = sigma_px / f
+    pad = math.ceil(3 * sig) + 2
+    big = cv2.GaussianBlur(np.pad(small, pad, mode="wrap"), (0, 0), sig)
+    if f == 1:
+        return np.asarray(big[pad:-pad, pad:-pad], np.float32)
+    up = cv2.resize(big, (big.shape[1] * f, big.shape[0] * f), interpolation=cv2.INTER_LINEAR)
+    o = pad * f + (f - 1) // 2
+    return np.asarray(up[o:o + c.shape[0], o:o + c.shape[1]], np.float32)
 
 
 def highpass_modulation(canvas: U8, sigma_px: float, contrast: float = 1.0) -> U8:
-    """Detail modulation canvas: canvas / blur(canvas), 128 = ×1, periodic blur (wrap padding)."""
+    """Detail modulation canvas: canvas / blur(canvas), 128 = ×1, periodic blur."""
     c = canvas.astype(np.float32) + 4.0
-    pad = int(math.ceil(3 * sigma_px)) + 1
-    big = np.pad(c, pad, mode="wrap")
-    blur = cv2.GaussianBlur(big, (0, 0), sigma_px)[pad:-pad, pad:-pad]
+    blur = _periodic_blur(c, sigma_px)
     ratio = 1.0 + contrast * (c / blur - 1.0)
     return np.clip(np.rint(128.0 * ratio), 0, 255).astype(np.uint8)
 
@@ -459,8 +510,10 @@ class World:
         if spec.site.contrast != 1.0:
             m = float(site.mean())
             site = np.clip(np.rint(m + spec.site.contrast * (site.astype(np.float32) - m)), 0, 255).astype(np.uint8)
-        canvas = mirror_canvas(site, mult)
-        self.site = MipAtlas(canvas)
+        skey = ("site", hash(site.tobytes()), site.shape, mult)
+        if skey not in _ATLAS_CACHE:
+            _cache_put(skey, MipAtlas(mirror_canvas(site, mult)))
+        self.site = _ATLAS_CACHE[skey]
         org = spec.site.origin_px if spec.site.origin_px is not None else ((w0 - 1) / 2, (h0 - 1) / 2)
         # canvas texel coordinate (column, row) of world (north 0, east 0)
         self.site_origin = (org[0] - ox, org[1] - oy)
@@ -473,19 +526,26 @@ class World:
             self.detail_shift = k
             g_d = self.site_gsd / 2**k
             size = spec.detail_size_px
+            contrast = spec.surface.contrast if spec.surface is not None else 1.0
             if detail_image is not None:
-                baked = detail_image
+                tile = detail_image
+                dkey: tuple[Any, ...] = ("detail-img", hash(tile.tobytes()), tile.shape, k, contrast)
             else:
                 assert spec.surface is not None
                 tile = _read_gray(resolve_path(spec.surface.image, base))
-                baked = bake_surface(tile, g_src, g_d, size, spec.seed * 7919 + 1,
-                                     patch_m=spec.surface.patch_m, rotate=spec.surface.rotate)
-            contrast = spec.surface.contrast if spec.surface is not None else 1.0
-            mod = highpass_modulation(baked, sigma_px=1.0 * 2**k, contrast=contrast)
+                dkey = ("detail", hash(tile.tobytes()), tile.shape, g_src, g_d, size, spec.seed,
+                        spec.surface.patch_m, spec.surface.rotate, k, contrast)
+            if dkey not in _ATLAS_CACHE:
+                baked = tile if detail_image is not None else bake_surface(
+                    tile, g_src, g_d, size, spec.seed * 7919 + 1, patch_m=spec.surface.patch_m,  # type: ignore[union-attr]
+                    rotate=spec.surface.rotate)  # type: ignore[union-attr]
+                # the band kept reaches ~3 site pixels, so the surface keeps the bodies of stones and
+                # tufts where the site photo is magnified (the same at every level: no seam between levels)
+                _cache_put(dkey, MipAtlas(highpass_modulation(baked, sigma_px=3.0 * 2**k, contrast=contrast)))
+            self.detail = _ATLAS_CACHE[dkey]
         else:
-            mod = np.full((256, 256), 128, np.uint8)
+            self.detail = MipAtlas(np.full((256, 256), 128, np.uint8))
         self.detail_gsd = self.site_gsd / 2**self.detail_shift
-        self.detail = MipAtlas(mod)
         rng = np.random.default_rng(spec.seed)
         self.detail_origin = (float(rng.uniform(0, self.detail.px)), float(rng.uniform(0, self.detail.py)))
         # ---- objects

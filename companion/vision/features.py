@@ -123,6 +123,32 @@ def match_descriptors(
     return Matches(np.array(qi, np.intp), np.array(ti, np.intp), np.array(dd, np.float32), strong, repeated)
 
 
+def self_similarity(descriptors: NDArray[np.uint8], points: NDArray[np.float64], hamming: int,
+                    separation_m: float) -> float:
+    """Share of features that have a look-alike elsewhere in the same image.
+
+    A look-alike is another descriptor within `hamming` bits whose ground point is more than
+    `separation_m` away (the same corner found at another pyramid level does not count). Natural
+    ground gives a few per cent; a tiled or strongly periodic surface gives tens of per cent.
+    """
+    n = len(descriptors)
+    if n < 2:
+        return 0.0
+    knn = _MATCHER.knnMatch(descriptors, descriptors, k=min(4, n))
+    pts = np.asarray(points, dtype=np.float64)
+    twins = 0
+    for i, ms in enumerate(knn):
+        for m in ms:
+            if m.trainIdx == i:
+                continue
+            if m.distance > hamming:
+                break
+            if float(np.hypot(*(pts[m.trainIdx] - pts[i]))) > separation_m:
+                twins += 1
+                break
+    return twins / n
+
+
 def prediction_gate(
     ground_query: NDArray[np.float64],
     ground_train: NDArray[np.float64],

@@ -9,6 +9,7 @@ RANSAC fit. The answer is a `Fix` with its consensus and covariance, or a `NoFix
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -20,7 +21,13 @@ from companion.config import VisionConfig
 from companion.geometry import wrap_pi
 from companion.types import Attitude, Fix, Frame, NoFix, NoFixReason
 from companion.vision.camera import CameraModel
-from companion.vision.features import Matches, OrbExtractor, match_descriptors, prediction_gate
+from companion.vision.features import (
+    Matches,
+    OrbExtractor,
+    match_descriptors,
+    prediction_gate,
+    self_similarity,
+)
 from companion.vision.ground import ground_points
 from companion.vision.rigid import RigidFit, ransac_rigid
 from companion.vision.undistort import Undistorter
@@ -79,12 +86,53 @@ def _attitude_problem(roll: float, pitch: float) -> str:
     return ""
 
 
-def _height_problem(height_m: float) -> str:
-    if not isinstance(height_m, (int, float)) or not math.isfinite(height_m):
-        return f"height {height_m!r} is not finite"
-    if height_m <= 0.0:
-        return f"height {height_m:.3f} m is not positive"
+def _height_problem(height_m: object) -> str:
+    try:
+        h = float(height_m)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return f"height {height_m!r} is not a number"
+    if not math.isfinite(h):
+        return f"height {h!r} is not finite"
+    if h <= 0.0:
+        return f"height {h:.3f} m is not positive"
     return ""
+
+
+def _time_of(frame: object) -> float:
+    t = getattr(frame, "t", math.nan)
+    try:
+        return float(t)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def keyframe_problem(kf: object) -> str:
+    """Why a keyframe's features cannot be used ('' if they can): types, shapes, finite values."""
+    if not isinstance(kf, GroundFeatures):
+        return f"keyframe is {type(kf).__name__}, not GroundFeatures"
+    d, g = kf.descriptors, kf.ground
+    if not (isinstance(d, np.ndarray) and d.dtype == np.uint8 and d.ndim == 2 and d.shape[1] == 32):
+        return "keyframe descriptors must be an (N, 32) uint8 array"
+    if not (isinstance(g, np.ndarray) and g.ndim == 2 and g.shape == (d.shape[0], 2)):
+        return "keyframe ground points must be an (N, 2) array matching the descriptors"
+    if not np.all(np.isfinite(g)):
+        return "keyframe ground points are not finite"
+    if _height_problem(kf.height_m):
+        return "keyframe " + _height_problem(kf.height_m)
+    return ""
+
+
+def _prediction(predicted: Sequence[float] | None) -> tuple[float, ...] | None:
+    """A usable prediction (dx, dy[, dyaw]) or None (absent, too short, or not finite)."""
+    if predicted is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in predicted)
+    except (TypeError, ValueError):
+        return None
+    if len(vals) < 2 or not all(math.isfinite(v) for v in vals[:2]):
+        return None
+    return vals[:3]
 
 
 class Localizer:
@@ -100,6 +148,7 @@ class Localizer:
         raw_valid = np.asarray(camera.valid_mask(), dtype=bool)
         self._raw_valid_sub = raw_valid[::8, ::8]
         self._shape = (int(camera.height), int(camera.width))
+        self._repetition: dict[int, tuple[weakref.ref[GroundFeatures], float]] = {}
 
     def _orb_mask(self) -> NDArray[np.uint8] | None:
         valid = getattr(self.undistorter, "valid", None)
@@ -138,7 +187,7 @@ class Localizer:
 
     def features(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
         """ORB keypoints (N, 2) in the virtual pinhole image and descriptors (N, 32) of a raw frame."""
-        virtual = self.undistorter.apply(image)
+        virtual = self.undistorter.apply(np.ascontiguousarray(image))
         return self._orb.detect(virtual)
 
     def _ground(self, px: NDArray[np.float32], roll: float, pitch: float,
@@ -168,12 +217,16 @@ class Localizer:
 
     def prepare(self, frame: Frame, attitude: Attitude, height_m: float) -> LiveFeatures | NoFix:
         """Checks and features of a live frame, done once however many keyframes it is tried against."""
-        t = float(frame.t) if isinstance(frame.t, (int, float)) else math.nan
-        problem = self.image_problem(frame.image)
+        t = _time_of(frame)
+        problem = self.image_problem(getattr(frame, "image", None))
         if problem:
             return NoFix(t, NoFixReason.IMAGE_INVALID, detail=problem)
-        if not attitude.is_finite():
-            return NoFix(t, NoFixReason.INVALID_ATTITUDE, detail="attitude is not finite")
+        try:
+            finite = isinstance(attitude, Attitude) and attitude.is_finite()
+        except TypeError:
+            finite = False
+        if not finite:
+            return NoFix(t, NoFixReason.INVALID_ATTITUDE, detail=f"attitude {attitude!r} is not finite")
         problem = _attitude_problem(attitude.roll, attitude.pitch)
         if problem:
             return NoFix(t, NoFixReason.INVALID_ATTITUDE, detail=problem)
@@ -196,18 +249,42 @@ class Localizer:
         """Matches (live = query, keyframe = train), gated by `predicted` when given."""
         cfg = self.cfg
         allowed = None
-        if predicted is not None and cfg.gate_radius_m_per_m > 0.0 and len(predicted) >= 2 \
-                and all(math.isfinite(float(v)) for v in predicted[:2]):
+        pred = _prediction(predicted)
+        if pred is not None and cfg.gate_radius_m_per_m > 0.0:
             radius = cfg.gate_radius_m_per_m * max(height_m, keyframe.height_m)
-            allowed = prediction_gate(live_ground, keyframe.ground, tuple(float(v) for v in predicted), radius,
+            allowed = prediction_gate(live_ground, keyframe.ground, pred, radius,
                                       math.radians(cfg.gate_yaw_tolerance_deg))
         return match_descriptors(live_desc, keyframe.descriptors, cfg.ratio_test, cfg.max_hamming, allowed,
                                  train_points=keyframe.ground, repeat_hamming=cfg.repeat_hamming,
                                  repeat_separation_m=cfg.ambiguity_separation_m_per_m * keyframe.height_m)
 
-    def repetitive(self, m: Matches) -> bool:
-        """True when the ratio test threw away many features because they have distant look-alikes."""
-        return m.repeated >= self.cfg.min_matches and m.repeated >= self.cfg.repetition_fraction * max(m.strong, 1)
+    def keyframe_repetition(self, keyframe: GroundFeatures) -> float:
+        """Share of the keyframe's features with a distant look-alike in the keyframe itself
+        (features.self_similarity); computed on first use and cached while the keyframe lives."""
+        key = id(keyframe)
+        hit = self._repetition.get(key)
+        if hit is not None and hit[0]() is keyframe:
+            return hit[1]
+        value = self_similarity(keyframe.descriptors, keyframe.ground, self.cfg.repeat_hamming,
+                                self.cfg.ambiguity_separation_m_per_m * keyframe.height_m)
+        cache = self._repetition
+
+        def forget(_ref: weakref.ref[GroundFeatures]) -> None:
+            cache.pop(key, None)
+
+        cache[key] = (weakref.ref(keyframe, forget), value)
+        return value
+
+    def repetition_problem(self, m: Matches, keyframe: GroundFeatures) -> str:
+        """Why the ground looks repetitive ('' if it does not): many features of the keyframe have
+        distant look-alikes, or the ratio test threw many matches away for that reason."""
+        frac = self.cfg.repetition_fraction
+        if m.repeated >= self.cfg.min_matches and m.repeated >= frac * max(m.strong, 1):
+            return f"{m.repeated}/{m.strong} strong matches have a distant look-alike"
+        rep = self.keyframe_repetition(keyframe)
+        if rep >= frac:
+            return f"{100 * rep:.0f} % of the keyframe's features have a distant look-alike"
+        return ""
 
     def fit(self, src: NDArray[np.float64], dst: NDArray[np.float64], height_m: float, seed: int) -> RigidFit | None:
         """The rigid RANSAC fit ``dst ≈ R src + t`` with this configuration's parameters."""
@@ -241,24 +318,26 @@ class Localizer:
     def solve(self, live: LiveFeatures, frame: Frame, height_m: float, keyframe: GroundFeatures, keyframe_index: int,
               predicted: Sequence[float] | None = None) -> Fix | NoFix:
         """Match a prepared live frame against one keyframe and judge the rigid fit."""
-        t = float(frame.t)
+        t = _time_of(frame)
+        problem = keyframe_problem(keyframe)
+        if problem:
+            return NoFix(t, NoFixReason.NO_KEYFRAME, keyframe_index, detail=problem)
         if len(keyframe) < self.cfg.min_features:
             return NoFix(t, NoFixReason.TOO_FEW_FEATURES, keyframe_index,
                          detail=f"{len(keyframe)} features in the keyframe")
         m = self.match(live.ground, live.descriptors, keyframe, height_m, predicted)
         n = len(m)
         if n < self.cfg.min_matches:
-            if self.repetitive(m):
-                return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n,
-                             detail=f"repetitive ground: {m.repeated}/{m.strong} features have distant look-alikes")
-            return NoFix(t, NoFixReason.TOO_FEW_MATCHES, keyframe_index, n, detail=f"{n} matches")
-        seed = ((int(frame.seq) & 0xFFFFFFFF) << 16) ^ (keyframe_index & 0xFFFF)
-        fit = self.fit(live.ground[m.query], keyframe.ground[m.train], height_m, seed)
-        res = self.judge(fit, n, height_m, t, keyframe_index)
-        if isinstance(res, NoFix) and res.reason is NoFixReason.NO_CONSENSUS and self.repetitive(m):
-            return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n, res.inliers, res.consensus,
-                         detail=f"repetitive ground: {m.repeated}/{m.strong} features have distant look-alikes; "
-                                f"{res.detail}")
+            res: Fix | NoFix = NoFix(t, NoFixReason.TOO_FEW_MATCHES, keyframe_index, n, detail=f"{n} matches")
+        else:
+            seed = ((int(frame.seq) & 0xFFFFFFFF) << 16) ^ (keyframe_index & 0xFFFF)
+            fit = self.fit(live.ground[m.query], keyframe.ground[m.train], height_m, seed)
+            res = self.judge(fit, n, height_m, t, keyframe_index)
+        if isinstance(res, NoFix) and res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
+            why = self.repetition_problem(m, keyframe)
+            if why:
+                return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n, res.inliers, res.consensus,
+                             detail=f"repetitive ground: {why}; {res.detail}")
         return res
 
     def locate(self, frame: Frame, attitude: Attitude, height_m: float, keyframe: GroundFeatures,
@@ -276,16 +355,15 @@ class Localizer:
             if isinstance(live, NoFix):
                 return live
             return self.solve(live, frame, float(height_m), keyframe, keyframe_index, predicted)
-        except (cv2.error, ValueError, TypeError, AttributeError, IndexError, FloatingPointError) as e:
-            t = float(frame.t) if isinstance(getattr(frame, "t", None), (int, float)) else math.nan
-            return NoFix(t, NoFixReason.IMAGE_INVALID, keyframe_index, detail=f"{type(e).__name__}: {e}")
+        except cv2.error as e:  # OpenCV refused the image data
+            return NoFix(_time_of(frame), NoFixReason.IMAGE_INVALID, keyframe_index, detail=f"OpenCV: {e}")
 
     def locate_best(self, frame: Frame, attitude: Attitude, height_m: float, keyframes: Sequence[GroundFeatures],
                     predicted: Sequence[float] | None = None, neighbours: int = 2) -> Fix | NoFix:
         """Locate against the keyframe just below the current height; try `neighbours` keyframes on
         either side (nearest first) when it gives no fix. The live frame is processed once.
         Returns the first Fix, or the NoFix of the primary keyframe."""
-        t = float(frame.t) if isinstance(getattr(frame, "t", None), (int, float)) else math.nan
+        t = _time_of(frame)
         if not keyframes:
             return NoFix(t, NoFixReason.NO_KEYFRAME)
         try:
@@ -293,27 +371,28 @@ class Localizer:
             if isinstance(live, NoFix):
                 return live
             first: NoFix | None = None
-            for idx in keyframe_order([k.height_m for k in keyframes], float(height_m), neighbours):
+            heights = [k.height_m if isinstance(k, GroundFeatures) else math.nan for k in keyframes]
+            for idx in keyframe_order(heights, float(height_m), neighbours):
                 res = self.solve(live, frame, float(height_m), keyframes[idx], idx, predicted)
                 if isinstance(res, Fix):
                     return res
                 first = first or res
-            assert first is not None
-            return first
-        except (cv2.error, ValueError, TypeError, AttributeError, IndexError, FloatingPointError) as e:
-            return NoFix(t, NoFixReason.IMAGE_INVALID, detail=f"{type(e).__name__}: {e}")
+            return first if first is not None else NoFix(t, NoFixReason.NO_KEYFRAME)
+        except cv2.error as e:
+            return NoFix(t, NoFixReason.IMAGE_INVALID, detail=f"OpenCV: {e}")
 
 
 def keyframe_order(heights: Sequence[float], height_m: float, neighbours: int = 2) -> list[int]:
     """Keyframe indices to try: the one just below `height_m` (the lowest if all are above), then
-    alternately the next above and the next below, up to `neighbours` on each side."""
-    if not heights:
+    alternately the next above and the next below, up to `neighbours` on each side. Keyframes
+    with a non-finite height are never chosen."""
+    h = np.asarray(heights, dtype=np.float64).reshape(-1)
+    usable = np.flatnonzero(np.isfinite(h))
+    if usable.size == 0:
         return []
-    h = np.asarray(heights, dtype=np.float64)
-    order = np.argsort(h, kind="stable")
+    order = usable[np.argsort(h[usable], kind="stable")]
     sorted_h = h[order]
-    pos = int(np.searchsorted(sorted_h, height_m, side="right")) - 1
-    pos = max(pos, 0)
+    pos = max(int(np.searchsorted(sorted_h, height_m, side="right")) - 1, 0)
     out = [int(order[pos])]
     for k in range(1, neighbours + 1):
         for p in (pos + k, pos - k):

@@ -9,6 +9,7 @@ frame, and OpenCV's relative pose maps X2 = R X1 + t.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -98,10 +99,19 @@ def essential(m: PeerInput) -> PeerResult | None:
         return None
     p1 = m.px_kf.astype(np.float64)
     p2 = m.px_cur.astype(np.float64)
-    e, mask = cv2.findEssentialMat(p1, p2, m.k, cv2.RANSAC, 0.999, _pixel_threshold(m))
-    if e is None or e.shape != (3, 3):
+    e_all, mask = cv2.findEssentialMat(p1, p2, m.k, cv2.RANSAC, 0.999, _pixel_threshold(m))
+    if e_all is None or e_all.shape[0] < 3 or e_all.shape[0] % 3:
         return None
-    n, rot, t, mask2, pts4 = cv2.recoverPose(e, p1, p2, m.k, 1e4, mask=mask)
+    # the five-point solver may return several stacked candidates: keep the one most points agree with
+    best: tuple[int, F64, F64, NDArray[np.uint8], F64] | None = None
+    for k in range(e_all.shape[0] // 3):
+        n, rot, t, mask2, pts4 = cv2.recoverPose(e_all[3 * k:3 * k + 3], p1, p2, m.k, distanceThresh=1e4,
+                                                 mask=mask.copy())
+        if best is None or n > best[0]:
+            best = (int(n), np.asarray(rot, np.float64), np.asarray(t, np.float64), np.asarray(mask2, np.uint8),
+                    np.asarray(pts4, np.float64))
+    assert best is not None
+    n, rot, t, mask2, pts4 = best
     good = mask2.ravel() > 0
     if n < 5 or not good.any():
         return None
@@ -117,4 +127,17 @@ def essential(m: PeerInput) -> PeerResult | None:
     return PeerResult(dx, dy, dyaw, int(n))
 
 
-PEERS = {"affine_partial": affine_partial, "homography": homography, "essential": essential}
+def _guarded(fn: Callable[[PeerInput], PeerResult | None]) -> Callable[[PeerInput], PeerResult | None]:
+    """A peer that answers None where OpenCV refuses the data (degenerate point sets)."""
+    def run(m: PeerInput) -> PeerResult | None:
+        try:
+            return fn(m)
+        except cv2.error:
+            return None
+    run.__name__ = fn.__name__
+    run.__doc__ = fn.__doc__
+    return run
+
+
+PEERS: dict[str, Callable[[PeerInput], PeerResult | None]] = {
+    "affine_partial": _guarded(affine_partial), "homography": _guarded(homography), "essential": _guarded(essential)}

@@ -1,0 +1,1 @@
+"""Tests that fly the application against ArduPilot SITL."""

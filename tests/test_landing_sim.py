@@ -1,0 +1,74 @@
+"""Closed-loop landings on the built-in simulator, through the real app (lockstep, deterministic).
+
+Each test flies a whole flight (teach, fly out, RTL, precision landing) and asserts the landing error
+against the true takeoff point, the states visited, and for faults the safe outcome.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from companion.sim.harness import Fault, Scenario
+from companion.sim.trial import run_trial
+
+pytestmark = pytest.mark.slow
+
+NOMINAL = ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M", "FINAL_DESCENT", "LANDED"]
+
+
+def fly(tmp_path: Path, name: str, **kw: object) -> dict:
+    sc = Scenario(**{"seed": 1, "fly_out_m": 20.0, **kw})  # type: ignore[arg-type]
+    return run_trial(sc, out_dir=tmp_path / name, report=False)
+
+
+def test_lands_on_takeoff_point_and_is_deterministic(tmp_path: Path) -> None:
+    a = fly(tmp_path, "a")
+    assert a["states"] == NOMINAL
+    assert a["success"]
+    assert a["landing_error_m"] < 0.15
+    assert a["baseline_error_m"] > 1.0
+    b = fly(tmp_path, "b")
+    assert abs(a["landing_error_m"] - b["landing_error_m"]) < 0.001
+    assert a["states"] == b["states"]
+
+
+def test_gust_push_triggers_recovery_climb_and_still_lands(tmp_path: Path) -> None:
+    r = fly(tmp_path, "gust", faults=[Fault("gust", state="DESCEND_MATCH", below_m=3.0, duration_s=1.5, value=9.0)])
+    assert "RECOVERY_CLIMB" in r["states"], r["states"]
+    assert r["states"][-1] == "LANDED"
+    assert r["landing_error_m"] < 0.3
+
+
+def test_pilot_mode_change_releases_control(tmp_path: Path) -> None:
+    r = fly(tmp_path, "pilot", faults=[Fault("pilot_mode", state="DESCEND_MATCH", below_m=5.0, duration_s=0.1)])
+    assert r["states"][-1] == "FALLBACK"
+    tr = [t for t in r["transitions"] if t["to"] == "FALLBACK"][0]
+    assert tr["event"] == "PILOT_OVERRIDE"
+    fault_t = float(r["faults"][0].split("@")[1])
+    assert tr["t"] - fault_t <= 1.0 / 15 + 1e-6  # within one frame
+    assert r["modes"][-1] == "LOITER"  # the pilot's mode stays; the app never switches it back
+
+
+def test_stale_camera_holds_then_falls_back_to_autopilot_land(tmp_path: Path) -> None:
+    r = fly(tmp_path, "stale", faults=[Fault("camera_stall", state="DESCEND_MATCH", below_m=5.0, duration_s=30.0)])
+    tr = [t for t in r["transitions"] if t["to"] == "FALLBACK"][0]
+    assert tr["event"] == "STALE_SENSOR" and "camera" in tr["detail"]
+    assert r["modes"][-1] == "LAND"
+    assert r["landing_error_m"] is not None  # the autopilot landed it
+
+
+def test_killed_and_restarted_app_resumes_and_lands(tmp_path: Path) -> None:
+    r = fly(tmp_path, "kill", faults=[Fault("kill_app", state="DESCEND_MATCH", below_m=4.0, duration_s=4.0)])
+    assert r["restarts"] == 1
+    assert r["states"].count("RETURN") == 2 and r["states"][-1] == "LANDED", r["states"]
+    assert r["landing_error_m"] < 0.2
+
+
+def test_corrupt_store_after_restart_falls_back_to_autopilot_landing(tmp_path: Path) -> None:
+    r = fly(tmp_path, "corrupt", faults=[Fault("corrupt_store", state="PASSIVE", duration_s=1.0)])
+    assert r["restarts"] == 1
+    assert any("teach store refused" in t for t in r["gcs"]), r["gcs"]
+    assert r["states"][-1] == "FALLBACK" and r["modes"][-1] == "LAND"
+    assert r["landing_error_m"] is not None
