@@ -65,9 +65,17 @@ class NewestFrame:
         self._new = asyncio.Event()
 
     async def pump(self) -> None:
-        async for f in self.camera.frames():
-            self._frame = f
-            self._new.set()
+        """Keep the newest frame. A camera that goes silent raises SensorError: log it and keep
+        listening (the control loop sees no frames and the state machine decides what that means)."""
+        while True:
+            try:
+                async for f in self.camera.frames():
+                    self._frame = f
+                    self._new.set()
+                return
+            except CompanionError as e:
+                log.warning("camera: %s", e)
+                await asyncio.sleep(0.5)
 
     async def next_frame(self, timeout_s: float) -> Frame | None:
         try:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from companion.config import VisionConfig
 from companion.teach.session import load_summary
@@ -53,7 +54,7 @@ def replay(d: Path, quiet: bool = True) -> dict[str, Any]:
                 raise ValueError(f"{d / rec['image']}: unreadable frame")
             pred = [None if p is None else (float(p[0]), float(p[1])) for p in a["pred"]]
             att = Attitude(a["t"], *a["att"])
-            res = locate_in_order(loc, Frame(a["t"], img, int(rec.get("seq") or 0)), att, a["h"], a["kfs"], pred, feats)
+            res = locate_in_order(loc, Frame(a["t"], np.asarray(img, dtype=np.uint8), int(rec.get("seq") or 0)), att, a["h"], a["kfs"], pred, feats)
             n += 1
             if isinstance(res, Fix):
                 live = rec.get("fix")

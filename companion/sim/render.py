@@ -372,6 +372,8 @@ class Renderer:
         """A renderer sharing this one's precomputation with other sensor effects."""
         r = Renderer.__new__(Renderer)
         r.__dict__.update(self.__dict__)
+        r.__dict__.pop("_buf", None)  # own work buffers, so both can render from different threads
+        r.__dict__.pop("_buf_u8", None)
         r.effects = replace(effects)
         return r
 

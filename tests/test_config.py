@@ -1,0 +1,71 @@
+"""Configuration: documented, validated, refused with the key named."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from companion.config import Config, ConfigError, config_from_dict, load_config, render_toml
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_shipped_file_is_the_documented_defaults() -> None:
+    assert (ROOT / "config" / "companion.toml").read_text() == render_toml()
+    assert load_config(ROOT / "config" / "companion.toml") == Config()
+
+
+def test_every_field_documents_unit_range_and_meaning() -> None:
+    text = render_toml()
+    for section in Config.model_fields:
+        sub = getattr(Config(), section)
+        if not hasattr(sub, "model_fields"):
+            continue
+        for name, info in type(sub).model_fields.items():
+            assert info.description, f"{section}.{name} has no description"
+            assert f"\n{name} = " in text
+
+
+def test_thesis_parameters_are_the_defaults() -> None:
+    c = Config()
+    assert (c.teach.fine_step_m, c.teach.fine_until_m, c.teach.coarse_step_m, c.teach.top_m) == (0.1, 2.0, 0.25, 7.5)
+    assert c.vision.consensus_floor == 0.30
+    assert c.control.hold_height_m == 1.0
+
+
+@pytest.mark.parametrize(("doc", "key", "why"), [
+    ({"vision": {"orb_features": -1}}, "vision.orb_features", "greater than or equal"),
+    ({"vision": {"bogus": 1}}, "vision.bogus", "unknown key"),
+    ({"nonsense": {}}, "nonsense", "unknown key"),
+    ({"control": {"kp": "fast"}}, "control.kp", "valid number"),
+    ({"control": {"kp": float("nan")}}, "control.kp", "finite"),
+    ({"safety": {"fallback_mode": "CRASH"}}, "safety.fallback_mode", "LAND"),
+    ({"teach": {"fine_until_m": 9.0}}, "fine_until_m", "must not exceed"),
+])
+def test_bad_values_are_refused_naming_the_key(doc: dict, key: str, why: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        config_from_dict(doc, "test.toml")
+    assert key in str(e.value) and why in str(e.value)
+
+
+def test_unreadable_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vision\norb = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_check_config_cli(tmp_path: Path) -> None:
+    good = subprocess.run([sys.executable, "-m", "companion.cli", "check-config", str(ROOT / "config" / "companion.toml")],
+                          capture_output=True, text=True, check=False)
+    assert good.returncode == 0 and "[vision]" in good.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[control]\nkp = -3\nwat = 1\n")
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "check-config", str(bad)], capture_output=True, text=True,
+                       check=False)
+    assert r.returncode == 1 and "control.kp" in r.stderr and "control.wat: unknown key" in r.stderr
