@@ -19,7 +19,9 @@ Rows, all on the same pairs in the same run, one thread (cv2.setNumThreads(1)):
               the default front end (undistortion, ORB, matching) plus the peer's own estimation;
   default_outliers70 — the default RANSAC after 70 % of each pair's matches are replaced by random
               ones (the consensus floor is not applied: it would, by design, refuse such a frame).
-Latency is per live frame, from the raw 1100×1100 fisheye image to the answer.
+Latency is per live frame, from the raw 1100×1100 fisheye image to the answer; each configuration runs a
+texture's frames back to back (as in a landing) and a frame's latency is the best of --repeats runs, so
+other processes on a shared machine do not inflate it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections import defaultdict
@@ -230,28 +233,49 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         by_tex[s.texture].append((i, s))
     rng = np.random.default_rng(args.seed + 1)
     t_start = time.perf_counter()
+    reps = max(1, args.repeats)
+
+    def best_of(fn: Any) -> tuple[float, Any]:
+        """Best time (ms) of `reps` runs and the first run's result: another process taking the
+        CPU only ever adds time, so the minimum is the pipeline's own cost."""
+        best, out = math.inf, None
+        for r in range(reps):
+            t0 = time.perf_counter()
+            res = fn()
+            best = min(best, 1000 * (time.perf_counter() - t0))
+            if r == 0:
+                out = res
+        return best, out
+
     for ti, (tex, items) in enumerate(by_tex.items()):
-        world = world_for(tex, seed=ti)
-        rend = Renderer(cam, world, SensorEffects(), seed=ti)
+        rend = Renderer(cam, world_for(tex, seed=ti), SensorEffects(), seed=ti)
         name = _short(tex)
+        batch = []
         for i, s in items:
             kimg, cimg = render(rend, s.kf), render(rend, s.cur)
+            batch.append((i, s, kimg, Frame(float(i), cimg, i), Attitude(float(i), s.cur.roll, s.cur.pitch, s.cur.yaw)))
+        # each configuration runs the batch's frames back to back, as in a landing (warm caches)
+        for key, loc in locs.items():
+            kfs = [loc.describe(kimg, s.kf.roll, s.kf.pitch, s.kf.height) for _, s, kimg, _, _ in batch]
+            keyframes[key].extend(kfs)
+            for (_, s, _, frame, att), kf in zip(batch, kfs, strict=True):
+                ms, res = best_of(lambda frame=frame, att=att, s=s, kf=kf, loc=loc:
+                                  loc.locate(frame, att, s.cur.height, kf, 0))
+                rows[key].add(name, ms, (res.dx, res.dy, res.dyaw) if isinstance(res, Fix) else None, s.truth(),
+                              s.cur.height)
+        # peers and the contaminated fit, on the default pipeline's matches
+        kfs = keyframes["default"][-len(batch):]
+        for (i, s, _, frame, att), kf in zip(batch, kfs, strict=True):
             truth = s.truth()
-            frame = Frame(float(i), cimg, i)
-            att = Attitude(float(i), s.cur.roll, s.cur.pitch, s.cur.yaw)
-            for key, loc in locs.items():
-                kf = loc.describe(kimg, s.kf.roll, s.kf.pitch, s.kf.height)
-                keyframes[key].append(kf)
-                t0 = time.perf_counter()
-                res = loc.locate(frame, att, s.cur.height, kf, 0)
-                ms = 1000 * (time.perf_counter() - t0)
-                rows[key].add(name, ms, (res.dx, res.dy, res.dyaw) if isinstance(res, Fix) else None, truth, s.cur.height)
-            # peers and the contaminated fit on the default pipeline's matches
-            kf = keyframes["default"][-1]
-            t0 = time.perf_counter()
-            live = main.prepare(frame, att, s.cur.height)
-            matches = main.match(live.ground, live.descriptors, kf, s.cur.height) if isinstance(live, LiveFeatures) else None
-            front_ms = 1000 * (time.perf_counter() - t0)
+
+            def front(frame: Frame = frame, att: Attitude = att, s: PairSpec = s,
+                      kf: GroundFeatures = kf) -> tuple[Any, Any]:
+                live = main.prepare(frame, att, s.cur.height)
+                if not isinstance(live, LiveFeatures):
+                    return live, None
+                return live, main.match(live.ground, live.descriptors, kf, s.cur.height)
+
+            front_ms, (live, matches) = best_of(front)
             if not isinstance(live, LiveFeatures) or matches is None or len(matches) < cfg.min_matches:
                 for key in (*PEERS, "default_outliers70"):
                     rows[key].add(name, front_ms, None, truth, s.cur.height)
@@ -262,20 +286,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                             roll_cur=s.cur.roll, pitch_cur=s.cur.pitch, roll_kf=s.kf.roll, pitch_kf=s.kf.pitch,
                             height_kf_m=s.kf.height, threshold_m=main.threshold_m(s.cur.height))
             for key, peer in PEERS.items():
-                t0 = time.perf_counter()
-                pr = peer(inp)
-                ms = front_ms + 1000 * (time.perf_counter() - t0)
+                ms, pr = best_of(lambda peer=peer, inp=inp: peer(inp))
                 ok = pr is not None and pr.inliers >= cfg.min_inliers and pr.inliers / len(qi) >= cfg.consensus_floor
-                rows[key].add(name, ms, (pr.dx, pr.dy, pr.dyaw) if ok and pr is not None else None, truth, s.cur.height)
+                rows[key].add(name, front_ms + ms, (pr.dx, pr.dy, pr.dyaw) if ok else None, truth, s.cur.height)
             # 70 % of the matches replaced by random correspondences
             bad = rng.random(len(qi)) < 0.7
             tj2 = tj.copy()
             tj2[bad] = rng.integers(0, len(kf), int(bad.sum()))
-            t0 = time.perf_counter()
-            fit = main.fit(live.ground[qi], kf.ground[tj2], s.cur.height, seed=i)
-            ms = front_ms + 1000 * (time.perf_counter() - t0)
+            ms, fit = best_of(lambda live=live, qi=qi, kf=kf, tj2=tj2, s=s, i=i:
+                              main.fit(live.ground[qi], kf.ground[tj2], s.cur.height, seed=i))
             ok = fit is not None and fit.n_inliers >= cfg.min_inliers
-            rows["default_outliers70"].add(name, ms, (float(fit.t[0]), float(fit.t[1]), fit.yaw) if ok and fit else None,
+            rows["default_outliers70"].add(name, front_ms + ms, (float(fit.t[0]), float(fit.t[1]), fit.yaw) if ok else None,
                                            truth, s.cur.height)
         if not args.json:
             print(f"  [{ti + 1}/{len(by_tex)}] {tex.name}: {len(items)} pairs, {time.perf_counter() - t_start:.0f} s",
@@ -286,8 +307,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     low: dict[str, Any] = {}
     for key in ("default", "thesis"):
         for lt in LOW_TEXTURE:
-            fx = rows[key].fix_by_texture.get(lt, [])
-            er = rows[key].by_texture.get(lt, [])
+            fx = [v for t, vs in rows[key].fix_by_texture.items() if t.startswith(lt) for v in vs]
+            er = [v for t, vs in rows[key].by_texture.items() if t.startswith(lt) for v in vs]
             low[f"{key}:{lt}"] = {"pairs": len(fx), "fix_rate": float(np.mean(fx)) if fx else math.nan,
                                   "median_err_m": float(np.median(er)) if er else math.nan,
                                   "p95_err_m": float(np.percentile(er, 95)) if er else math.nan}
@@ -305,7 +326,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         mem[key] = {"keyframes": 60, "mb": 60 * per / 1e6, "mean_features": float(np.mean([len(k) for k in kfs]))}
     out["memory_60_keyframes"] = mem
     out["ambiguity"] = ambiguity(cam, main, data, args.ambiguity_pairs, args.seed)
-    out["settings"] = {"pairs": args.pairs, "textures": len(texs), "seed": args.seed,
+    out["settings"] = {"pairs": args.pairs, "textures": len(texs), "seed": args.seed, "repeats": reps,
+                       "load_average": os.getloadavg()[0], "cpus": os.cpu_count(),
                        "default_config": {k: v for k, v in cfg.model_dump().items()
                                           if k.startswith(("virtual", "orb", "ransac_sample"))}}
     return out
@@ -346,7 +368,9 @@ def ambiguity(cam: Any, loc: Localizer, data: Path, n: int, seed: int) -> dict[s
 
 
 def print_table(out: dict[str, Any]) -> None:
-    print(f"\nLocalisation bench: {out['settings']['pairs']} pairs over {out['settings']['textures']} textures")
+    st = out["settings"]
+    print(f"\nLocalisation bench: {st['pairs']} pairs over {st['textures']} textures; latency = best of "
+          f"{st['repeats']} runs per frame, one thread, load average {st['load_average']:.1f} on {st['cpus']} CPUs")
     print(f"{'method':24s} {'med ms':>7s} {'p95 ms':>7s} {'med err':>8s} {'p95 err':>8s} {'med %h':>7s} "
           f"{'p95 %h':>7s} {'yaw med':>8s} {'yaw p95':>8s} {'fix rate':>8s}")
     for key in ("default", "thesis", "thesis_at_default_size", "affine_partial", "homography", "essential",
@@ -378,6 +402,8 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=232, help="number of rendered pairs (default 232: 8 per texture)")
     ap.add_argument("--ambiguity-pairs", type=int, default=40, help="pairs on repetitive ground")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs per frame; the best is its latency (removes other processes' interference)")
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"), help="folder of ground photographs")
     ap.add_argument("--json", action="store_true", help="print the results as one JSON object on the last line")
     args = ap.parse_args()

@@ -212,8 +212,8 @@ class App:
         """SIGTERM path: mid-landing, hand the vehicle to the autopilot's LAND before exiting."""
         if self.machine.state in ACTIVE:
             with contextlib.suppress(CompanionError, TimeoutError):
-                await self._timed(self.vehicle.release_control(FlightMode.LAND), self.cfg.vehicle.command_timeout_s,
-                                  "release")
+                await self._timed(self.vehicle.release_control(FlightMode.LAND),
+                                  2.0 * self.cfg.vehicle.command_timeout_s + 1.0, "release")
                 await self._say(Severity.WARNING, "PL companion stopping: vehicle handed to LAND")
         self.stop()
 
@@ -439,7 +439,8 @@ class App:
                                                 "detail": tr.detail})
 
     async def _action(self, action: Action) -> None:
-        to = self.cfg.vehicle.command_timeout_s
+        # mode changes wait for the command's ack and then for HEARTBEAT to show the new mode
+        to = 2.0 * self.cfg.vehicle.command_timeout_s + 1.0 + self.cfg.vehicle.offboard_preroll_s
         if action is Action.TAKE_CONTROL:
             await self._timed(self.vehicle.take_control(), to, "take control")
         elif action is Action.RELEASE_FALLBACK:

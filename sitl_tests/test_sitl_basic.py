@@ -1,5 +1,6 @@
-"""MavsdkVehicle against ArduCopter SITL: connect, arm, take off in GUIDED, rangefinder, velocity
-setpoints and their watchdog, mode changes, status text to a ground station, LAND to touchdown."""
+"""MavsdkVehicle against ArduCopter SITL: connect, arm, take off in GUIDED, rangefinder, the camera
+bridge, velocity setpoints and their watchdog, mode changes, status text to a ground station, LAND to
+touchdown."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -16,7 +18,11 @@ from companion.config import RangefinderConfig, VehicleConfig
 from companion.io.mavlink_rangefinder import MavlinkRangefinder
 from companion.io.mavsdk_vehicle import MavsdkVehicle
 from companion.ports import VehicleError
+from companion.sim.render import Renderer
+from companion.sim.world import World
 from companion.types import FlightMode, Severity, VehicleState
+from companion.vision.camera import load_camera
+from sitl_tests.camera_bridge import SitlCamera
 from sitl_tests.launcher import SitlProcess, free_udp_port
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(300)]
@@ -114,6 +120,16 @@ async def test_connect_arm_takeoff_guided_velocity_land(sitl: Callable[..., Sitl
         r = await asyncio.wait_for(anext(rf.ranges()), 5.0)
         assert r.valid and abs(r.metres - (-st(v).position.down)) < 0.5
         await rf.close()
+
+        # the camera bridge: a frame rendered from SITL's true pose, which agrees with the EKF here
+        cam = SitlCamera(v, Renderer(load_camera("fisheye"), World.default()), proc.config.home, fps=5.0)
+        await cam.start()
+        frame = await asyncio.wait_for(anext(cam.frames()), 30.0)
+        truth = cam.truth
+        assert truth is not None
+        assert np.linalg.norm(truth.position() - st(v).position.as_array()) < 1.0
+        assert frame.image.dtype == np.uint8 and frame.image.ndim == 2 and float(frame.image.std()) > 5.0
+        await cam.close()
 
         # velocity setpoints in GUIDED
         await v.take_control()
