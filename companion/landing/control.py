@@ -19,20 +19,32 @@ class PositionController:
         self.cfg = cfg
         self.integral = np.zeros(2)
         self.t_last: float | None = None
+        self.disturbance = np.zeros(2)
+        self.last_cmd: F64 | None = None
 
     def reset(self) -> None:
         self.integral = np.zeros(2)
         self.t_last = None
+        self.disturbance = np.zeros(2)
+        self.last_cmd = None
 
     def speed_limit(self, height_m: float) -> float:
         c = self.cfg
         return min(c.max_speed_m_s, max(c.min_speed_limit_m_s, c.max_speed_per_m * max(height_m, 0.0)))
 
-    def update(self, t: float, error_ne: F64, height_m: float) -> F64:
-        """Velocity (north, east) in m/s that drives `error_ne` (target minus position) to zero."""
+    def update(self, t: float, error_ne: F64, height_m: float, velocity_ne: F64 | None = None) -> F64:
+        """Velocity (north, east) in m/s that drives `error_ne` (target minus position) to zero.
+
+        With the vehicle's measured velocity, the difference between what was commanded and what the
+        autopilot achieved (gusts its velocity loop has not caught yet) is low-passed and fed back
+        against itself: a disturbance observer that stiffens the vehicle from outside the autopilot.
+        """
         c = self.cfg
         dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
         self.t_last = t
+        if velocity_ne is not None and self.last_cmd is not None and c.disturbance_gain > 0.0:
+            miss = np.asarray(velocity_ne, dtype=float) - self.last_cmd
+            self.disturbance += (miss - self.disturbance) * min(1.0, dt / c.disturbance_tau_s)
         limit = self.speed_limit(height_m)
         e = np.asarray(error_ne, dtype=float)
         p = c.kp * e
@@ -41,13 +53,14 @@ class PositionController:
         n = float(np.hypot(*self.integral))
         if n > c.integral_limit_m_s:  # anti-windup: bound the integral term itself
             self.integral *= c.integral_limit_m_s / n
-        v = p + self.integral
+        v = p + self.integral - c.disturbance_gain * self.disturbance
         speed = float(np.hypot(*v))
         if speed > limit:
             v *= limit / speed
             # conditional integration: do not let the integral grow while saturated
             if float(np.hypot(*e)) < c.integral_zone_m:
                 self.integral -= c.ki * e * dt
+        self.last_cmd = v.copy()
         return v
 
 

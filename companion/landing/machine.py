@@ -399,8 +399,13 @@ class LandingMachine:
         pos = self.position_estimate()
         if pos is None or self._height is None or self._stale(inp):
             return self._hold_setpoint()
-        v = self.pc.update(inp.now, self.target() - pos, self._height)
+        v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp))
         return Setpoint(float(v[0]), float(v[1]), down)
+
+    @staticmethod
+    def _velocity(inp: Inputs) -> F64 | None:
+        v = inp.vehicle
+        return None if v is None else np.array([v.velocity.north, v.velocity.east])
 
     def _idle(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
         v = inp.vehicle
@@ -516,7 +521,10 @@ class LandingMachine:
         pos = self.position_estimate()
         if self.fresh_fix_now() and pos is not None:
             err = float(np.hypot(*(self.target() - pos)))
-            self.aligned_frames = self.aligned_frames + 1 if err < c.align_threshold_m else 0
+            # in gusts perfect alignment may never last N frames: the threshold relaxes with time, bounded
+            relax = 1.0 + max(0.0, inp.now - self.entered_at) / c.align_relax_s
+            thr = min(c.align_threshold_m * relax, max(c.align_threshold_max_m, c.align_threshold_m))
+            self.aligned_frames = self.aligned_frames + 1 if err < thr else 0
         if self.aligned_frames >= c.align_frames:
             return Event.ALIGNED, f"{self.aligned_frames} frames"
         down = 0.0 if self._height is None else height_hold(c.hold_height_m, self._height, c.height_kp,
@@ -534,7 +542,7 @@ class LandingMachine:
             out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
             return None, ""
         h = self._height if self._height is not None else 0.0
-        vel = self.pc.update(inp.now, self.target() - pos, max(h, 0.0))
+        vel = self.pc.update(inp.now, self.target() - pos, max(h, 0.0), self._velocity(inp))
         out.setpoint = Setpoint(float(vel[0]), float(vel[1]), c.final_descent_speed_m_s)
         return None, ""
 

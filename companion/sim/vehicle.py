@@ -32,11 +32,11 @@ class VehicleParams:
     """Airframe and autopilot constants of the simulated vehicle."""
 
     drag_per_s: float = 0.3  # linear drag: acceleration per m/s of air-relative speed
-    accel_max_m_s2: float = 5.0
+    accel_max_m_s2: float = G * math.tan(math.radians(30.0))  # ArduCopter ANGLE_MAX 30°
     vel_kp: float = 2.5
     vel_ki: float = 1.0
     tilt_tau_s: float = 0.08
-    tilt_max_rad: float = math.radians(35.0)
+    tilt_max_rad: float = math.radians(30.0)
     climb_tau_s: float = 0.25
     yaw_tau_s: float = 0.3
     pos_kp: float = 1.0
@@ -307,7 +307,7 @@ class SimVehicle:
             return
         # horizontal velocity loop on the estimate (estimate velocity ~ true velocity)
         err = cmd[:2] - self.vel[:2]
-        self.vel_int = np.clip(self.vel_int + p.vel_ki * err * dt, -4.0, 4.0)
+        self.vel_int = np.clip(self.vel_int + p.vel_ki * err * dt, -p.accel_max_m_s2, p.accel_max_m_s2)
         acc_cmd = p.vel_kp * err + self.vel_int
         a = float(np.hypot(*acc_cmd))
         if a > p.accel_max_m_s2:
