@@ -25,7 +25,7 @@ import cv2
 from companion.config import Config, RecordConfig
 from companion.geometry import vertical_height
 from companion.landing.machine import ACTIVE, Action, Command, Inputs, LandingMachine, LandingState, Outputs
-from companion.ports import Camera, CompanionError, Rangefinder, Vehicle, VehicleError
+from companion.ports import Camera, CompanionError, FrameSlot, FrameSource, Rangefinder, Vehicle, VehicleError
 from companion.teach.session import TeachSession, load_summary
 from companion.teach.store import KeyframeStore, StoreError
 from companion.types import Fix, FlightMode, Frame, NoFix, Range, Severity, VehicleState
@@ -47,22 +47,12 @@ class GroundLinkLike(Protocol):
     async def run(self) -> None: ...
 
 
-class FrameSource(Protocol):
-    """Newest camera frame, or None when none arrived within `timeout_s`."""
-
-    async def next_frame(self, timeout_s: float) -> Frame | None: ...
-
-    def want_images(self, wanted: bool) -> None:
-        """Hint: the app does not need images now (a simulator may skip rendering)."""
-
-
 class NewestFrame:
     """FrameSource over a Camera port: a task keeps only the newest frame."""
 
     def __init__(self, camera: Camera) -> None:
         self.camera = camera
-        self._frame: Frame | None = None
-        self._new = asyncio.Event()
+        self._slot = FrameSlot()
 
     async def pump(self) -> None:
         """Keep the newest frame. A camera that goes silent raises SensorError: log it and keep
@@ -70,21 +60,14 @@ class NewestFrame:
         while True:
             try:
                 async for f in self.camera.frames():
-                    self._frame = f
-                    self._new.set()
+                    self._slot.put(f)
                 return
             except CompanionError as e:
                 log.warning("camera: %s", e)
                 await asyncio.sleep(0.5)
 
     async def next_frame(self, timeout_s: float) -> Frame | None:
-        try:
-            async with asyncio.timeout(timeout_s):
-                await self._new.wait()
-        except TimeoutError:
-            return None
-        self._new.clear()
-        return self._frame
+        return await self._slot.next_frame(timeout_s)
 
     def want_images(self, wanted: bool) -> None:
         return None

@@ -6,6 +6,7 @@ time on the drone and in lockstep (faster than real time) in the simulator.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from typing import Protocol, runtime_checkable
 
@@ -76,3 +77,33 @@ class Rangefinder(Protocol):
     def ranges(self) -> AsyncIterator[Range]: ...
 
     async def close(self) -> None: ...
+
+
+class FrameSource(Protocol):
+    """What the control loop reads: the newest camera frame, or None when none arrived in time."""
+
+    async def next_frame(self, timeout_s: float) -> Frame | None: ...
+
+    def want_images(self, wanted: bool) -> None:
+        """Hint: the app does not need images now (a simulator may skip rendering)."""
+
+
+class FrameSlot:
+    """Newest-frame-wins hand-over between a producer task and the control loop (no backlog)."""
+
+    def __init__(self) -> None:
+        self._frame: Frame | None = None
+        self._new = asyncio.Event()
+
+    def put(self, frame: Frame) -> None:
+        self._frame = frame
+        self._new.set()
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._new.wait()
+        except TimeoutError:
+            return None
+        self._new.clear()
+        return self._frame

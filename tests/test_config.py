@@ -22,7 +22,7 @@ def test_every_field_documents_unit_range_and_meaning() -> None:
     text = render_toml()
     for section in Config.model_fields:
         sub = getattr(Config(), section)
-        if not hasattr(sub, "model_fields"):
+        if not hasattr(type(sub), "model_fields"):
             continue
         for name, info in type(sub).model_fields.items():
             assert info.description, f"{section}.{name} has no description"

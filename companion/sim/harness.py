@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.geometry import r_world_body
+from companion.ports import FrameSlot
 from companion.sim.render import Renderer, SensorEffects
 from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams
 from companion.sim.wind import GpsDrift, Wind
@@ -30,12 +31,18 @@ from companion.vision.camera import CameraModel, load_camera
 class Fault:
     """A scripted fault: `kind` happens when the landing state is `state` (or at sim time `t`)."""
 
-    kind: str  # "camera_stall", "range_stall", "pilot_mode", "gust", "kill_app", "corrupt_store"
+    kind: str  # "camera_stall", "range_stall", "pilot_mode", "gust", "kill_app", "corrupt_store", scene faults
     t: float | None = None
     state: str | None = None
     below_m: float | None = None  # and the vehicle is below this height
     duration_s: float = 3.0
     value: float = 0.0
+    # scene faults (see SimHarness._scene_faults): "move_box" moves box `name` to (north, east);
+    # "wobble" rocks the airframe by ±`value` deg in roll and pitch at about `hz`
+    name: str = ""
+    north: float = 0.0
+    east: float = 0.0
+    hz: float = 2.0
 
 
 @dataclass
@@ -125,6 +132,8 @@ class SimHarness:
         self.fault_log: list[str] = []
         self._rng = np.random.default_rng(sc.seed + 31337)
         self.render_ms: list[float] = []
+        self._wobble = (0.0, 0.0)  # roll, pitch offsets (rad) currently added by a "wobble" fault
+        self._moved: set[int] = set()
 
     # ---- the pilot ----------------------------------------------------------------------------------
     def mission(self) -> list[MissionItem]:
@@ -173,6 +182,39 @@ class SimHarness:
                     self.fault_log.append(tag)
         return kinds
 
+    # ---- scene faults (experiments: scene change, aggressive takeoff) ------------------------------------
+    def _scene_faults(self) -> None:
+        """Faults that change the world or the airframe's attitude, applied after each physics step.
+
+        move_box: the box `name` is moved to (north, east) once (e.g. the van driven away after takeoff).
+        wobble: roll and pitch rocked by ±`value` deg at `hz` (pitch at 1.3 × hz), body rates to match;
+        seen by the camera, the IMU and the rangefinder but not fed back into the translational physics
+        (a few-hertz wobble moves a multirotor by about a centimetre).
+        """
+        v = self.vehicle
+        for f in self._active_faults():
+            if f.kind == "move_box" and id(f) not in self._moved:
+                self._moved.add(id(f))
+                self.world.move_object(f.name, f.north, f.east)
+                self.fault_log.append(f"move_box@{v.t:.1f}")
+            elif f.kind == "wobble" and v.in_air and self._wobble == (0.0, 0.0):
+                a, w = math.radians(f.value), 2 * math.pi * f.hz
+                dr, dp = a * math.sin(w * v.t), a * math.sin(1.3 * w * v.t + 1.0)
+                self._wobble = (dr, dp)
+                v.roll += dr
+                v.pitch += dp
+                v.rates = v.rates + np.array([a * w * math.cos(w * v.t), 1.3 * a * w * math.cos(1.3 * w * v.t + 1.0),
+                                              0.0])
+                if not self.fault_log or not self.fault_log[-1].startswith("wobble"):
+                    self.fault_log.append(f"wobble@{v.t:.1f}")
+
+    def _unwobble(self) -> None:
+        """Take the wobble offsets out again before the physics step."""
+        if self._wobble != (0.0, 0.0):
+            self.vehicle.roll -= self._wobble[0]
+            self.vehicle.pitch -= self._wobble[1]
+            self._wobble = (0.0, 0.0)
+
     # ---- sensors ----------------------------------------------------------------------------------------
     def _measure_range(self) -> Range:
         v = self.vehicle
@@ -197,7 +239,7 @@ class SimHarness:
     def want_images(self, wanted: bool) -> None:
         self._wanted = wanted
 
-    def _render(self) -> Frame:
+    def render_frame(self) -> Frame:
         v = self.vehicle
         t0 = time.perf_counter()
         img = self.renderer.render(v.pos, v.roll, v.pitch, v.yaw, body_rates=(float(v.rates[0]), float(v.rates[1]),
@@ -210,7 +252,9 @@ class SimHarness:
         """One camera period of simulated time; returns the faults active now."""
         self.pilot()
         kinds = self._apply_faults()
+        self._unwobble()
         self.vehicle.advance(1.0 / self.fps)
+        self._scene_faults()
         v = self.vehicle
         self.path.append((v.t, float(v.pos[0]), float(v.pos[1]), v.height_above_ground()))
         if "range_stall" not in kinds:
@@ -223,7 +267,7 @@ class SimHarness:
         kinds = self.advance()
         if "camera_stall" in kinds or not self._wanted:
             return None
-        return self._render()
+        return self.render_frame()
 
     async def close(self) -> None:
         return None
@@ -244,8 +288,7 @@ class RealtimeSim:
 
     def __init__(self, harness: SimHarness) -> None:
         self.h = harness
-        self._frame: Frame | None = None
-        self._new = asyncio.Event()
+        self._slot = FrameSlot()
         self._wanted = True
 
     def want_images(self, wanted: bool) -> None:
@@ -257,19 +300,12 @@ class RealtimeSim:
         while True:
             kinds = self.h.advance()
             if "camera_stall" not in kinds and self._wanted:
-                self._frame = await asyncio.to_thread(self.h._render)
-                self._new.set()
+                self._slot.put(await asyncio.to_thread(self.h.render_frame))
             nxt += period
             await asyncio.sleep(max(0.0, nxt - time.monotonic()))
 
     async def next_frame(self, timeout_s: float) -> Frame | None:
-        try:
-            async with asyncio.timeout(timeout_s):
-                await self._new.wait()
-        except TimeoutError:
-            return None
-        self._new.clear()
-        return self._frame
+        return await self._slot.next_frame(timeout_s)
 
 
 def baseline_error(sc: Scenario, world: World, camera: CameraModel, fps: float = 15.0) -> float:
