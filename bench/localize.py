@@ -177,7 +177,7 @@ class Row:
     """Accumulates one method's results."""
 
     def __init__(self) -> None:
-        self.ms: list[float] = []
+        self.ms: list[np.ndarray] = []
         self.err: list[float] = []
         self.rel: list[float] = []
         self.yaw: list[float] = []
@@ -186,7 +186,7 @@ class Row:
         self.by_texture: dict[str, list[float]] = defaultdict(list)
         self.fix_by_texture: dict[str, list[int]] = defaultdict(list)
 
-    def add(self, tex: str, ms: float, est: tuple[float, float, float] | None, truth: tuple[float, float, float],
+    def add(self, tex: str, ms: np.ndarray, est: tuple[float, float, float] | None, truth: tuple[float, float, float],
             h: float) -> None:
         self.n += 1
         self.ms.append(ms)
@@ -203,7 +203,10 @@ class Row:
     def summary(self) -> dict[str, float]:
         def q(v: list[float], p: float) -> float:
             return float(np.percentile(v, p)) if v else math.nan
-        return {"median_ms": q(self.ms, 50), "p95_ms": q(self.ms, 95), "median_err_m": q(self.err, 50),
+        cpu = [float(m[0]) for m in self.ms]
+        wall = [float(m[1]) for m in self.ms]
+        return {"median_ms": q(cpu, 50), "p95_ms": q(cpu, 95), "median_wall_ms": q(wall, 50),
+                "p95_wall_ms": q(wall, 95), "median_err_m": q(self.err, 50),
                 "p95_err_m": q(self.err, 95), "median_yaw_err_deg": q(self.yaw, 50),
                 "p95_yaw_err_deg": q(self.yaw, 95), "median_err_pct_h": 100 * q(self.rel, 50),
                 "p95_err_pct_h": 100 * q(self.rel, 95), "fix_rate": self.fixes / self.n if self.n else math.nan,
@@ -235,17 +238,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t_start = time.perf_counter()
     reps = max(1, args.repeats)
 
-    def best_of(fn: Any) -> tuple[float, Any]:
-        """Best time (ms) of `reps` runs and the first run's result: another process taking the
-        CPU only ever adds time, so the minimum is the pipeline's own cost."""
-        best, out = math.inf, None
+    def best_of(fn: Any) -> tuple[np.ndarray, Any]:
+        """(thread CPU ms, wall-clock ms), each the best of `reps` runs, and the first run's result.
+        The CPU time of the one thread doing the work is what the frame costs on a core of its own;
+        on a shared machine the wall clock also counts time spent waiting for other processes."""
+        cpu = wall = math.inf
+        out = None
         for r in range(reps):
-            t0 = time.perf_counter()
+            c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
             res = fn()
-            best = min(best, 1000 * (time.perf_counter() - t0))
+            c1, w1 = time.thread_time_ns(), time.perf_counter_ns()
+            cpu, wall = min(cpu, (c1 - c0) / 1e6), min(wall, (w1 - w0) / 1e6)
             if r == 0:
                 out = res
-        return best, out
+        return np.array([cpu, wall]), out
 
     for ti, (tex, items) in enumerate(by_tex.items()):
         rend = Renderer(cam, world_for(tex, seed=ti), SensorEffects(), seed=ti)
@@ -369,18 +375,20 @@ def ambiguity(cam: Any, loc: Localizer, data: Path, n: int, seed: int) -> dict[s
 
 def print_table(out: dict[str, Any]) -> None:
     st = out["settings"]
-    print(f"\nLocalisation bench: {st['pairs']} pairs over {st['textures']} textures; latency = best of "
-          f"{st['repeats']} runs per frame, one thread, load average {st['load_average']:.1f} on {st['cpus']} CPUs")
-    print(f"{'method':24s} {'med ms':>7s} {'p95 ms':>7s} {'med err':>8s} {'p95 err':>8s} {'med %h':>7s} "
+    print(f"\nLocalisation bench: {st['pairs']} pairs over {st['textures']} textures. Latency per frame from the raw "
+          f"fisheye image, one thread: CPU time of that thread (wall clock in brackets), best of {st['repeats']} runs; "
+          f"load average {st['load_average']:.1f} on {st['cpus']} CPUs")
+    print(f"{'method':24s} {'med ms':>13s} {'p95 ms':>13s} {'med err':>8s} {'p95 err':>8s} {'med %h':>7s} "
           f"{'p95 %h':>7s} {'yaw med':>8s} {'yaw p95':>8s} {'fix rate':>8s}")
     for key in ("default", "thesis", "thesis_at_default_size", "affine_partial", "homography", "essential",
                 "default_outliers70"):
         r = out[key]
-        print(f"{key:24s} {r['median_ms']:7.1f} {r['p95_ms']:7.1f} {100 * r['median_err_m']:6.1f}cm "
-              f"{100 * r['p95_err_m']:6.1f}cm {r['median_err_pct_h']:6.2f}% {r['p95_err_pct_h']:6.2f}% "
-              f"{r['median_yaw_err_deg']:7.2f}° {r['p95_yaw_err_deg']:7.2f}° {r['fix_rate']:8.2f}")
+        print(f"{key:24s} {r['median_ms']:5.1f} ({r['median_wall_ms']:5.1f}) {r['p95_ms']:5.1f} ({r['p95_wall_ms']:5.1f}) "
+              f"{100 * r['median_err_m']:6.1f}cm {100 * r['p95_err_m']:6.1f}cm {r['median_err_pct_h']:6.2f}% "
+              f"{r['p95_err_pct_h']:6.2f}% {r['median_yaw_err_deg']:7.2f}° {r['p95_yaw_err_deg']:7.2f}° {r['fix_rate']:8.2f}")
     d, t = out["default"], out["thesis"]
-    print(f"speed-up default vs thesis (median): {t['median_ms'] / d['median_ms']:.1f}x")
+    print(f"speed-up default vs thesis (median): {t['median_ms'] / d['median_ms']:.1f}x CPU, "
+          f"{t['median_wall_ms'] / d['median_wall_ms']:.1f}x wall clock")
     print("\nlow-texture surfaces:")
     for key, v in out["low_texture"].items():
         print(f"  {key:36s} pairs {v['pairs']:3d}  fix rate {v['fix_rate']:.2f}  median err "

@@ -10,6 +10,7 @@ import sys
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("companion.cli_config", "validate a configuration file and print the effective config"),
+    "experiment": ("companion.cli_experiment", "run the thesis' chapter-4 experiments in simulation (tables, CSV, plots)"),
     "render": ("companion.sim.render_cli", "save what the downward camera sees at one pose"),
     "run": ("companion.cli_run", "run the companion service (real vehicle, camera and rangefinder)"),
     "replay": ("companion.cli_replay", "rerun the vision pipeline on recorded flights; failed-localisation rate"),

@@ -7,6 +7,11 @@ carry the time the pose arrived (the vehicle adapter's monotonic clock); the new
 
 It also keeps the newest true position, which the landing tests use to measure the landing error
 against the true takeoff point rather than against the (drifting) EKF estimate.
+
+Two ways to get frames: `frames()` (the Camera port) renders inside the consumer's iteration;
+`start(render=True)` runs a render task instead, and the bridge is then the app's FrameSource
+(`next_frame`, `want_images`): it renders only while the app wants images and the vehicle is off the
+ground, which keeps the CPU free for SITL while the app only watches (PASSIVE).
 """
 
 from __future__ import annotations
@@ -74,14 +79,19 @@ def sim_state_pose(fields: dict[str, Any], origin_lat_e7: int, origin_lon_e7: in
 
 
 class SitlCamera:
-    """Camera port over SITL ground truth. `home` is SITL's --home "lat,lon,alt,yaw" (the takeoff point)."""
+    """Camera port over SITL ground truth. `home` is SITL's --home "lat,lon,alt,yaw" (the takeoff point).
+
+    The ground's altitude is `ground_alt_m`, or by default the altitude of the first SIM_STATE: SITL's
+    vehicle starts on the ground and its reference point rests a few centimetres above --home's altitude,
+    at the height from which the simulated rangefinder measures (so camera and rangefinder agree).
+    """
 
     def __init__(self, source: PoseSource, renderer: ImageRenderer, home: str, fps: float = 15.0,
                  pose_rate_hz: float = 50.0, min_height_m: float = 0.05,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        lat, lon, alt, *_ = (float(x) for x in home.split(","))
+                 clock: Callable[[], float] = time.monotonic, ground_alt_m: float | None = None) -> None:
+        lat, lon, _alt, *_ = (float(x) for x in home.split(","))
         self._origin = (round(lat * 1e7), round(lon * 1e7))
-        self._ground_alt = alt
+        self._ground_alt = ground_alt_m
         self._source = source
         self._renderer = renderer
         self._period = 1.0 / fps
@@ -91,20 +101,37 @@ class SitlCamera:
         self._pose: TruePose | None = None
         self._closed = False
         self._reader: asyncio.Task[None] | None = None
+        self._renderer_task: asyncio.Task[None] | None = None
+        self._wanted = True
+        self._frame: Frame | None = None
+        self._new = asyncio.Event()
+        self._seq = 0
+        #: wall time of each rendered frame (ms), for the test's figures
+        self.render_ms: list[float] = []
 
     @property
     def truth(self) -> TruePose | None:
         """Newest true pose (None before the first SIM_STATE)."""
         return self._pose
 
-    async def start(self) -> None:
-        """Request SIM_STATE and start following it."""
+    async def start(self, render: bool = False) -> None:
+        """Request SIM_STATE and start following it; with `render`, also start the FrameSource's render task."""
         await self._source.set_message_rate(MSG_SIM_STATE, self._pose_rate_hz, "SIM_STATE")
-        self._reader = asyncio.get_running_loop().create_task(self._follow(), name="sitl.sim_state")
+        loop = asyncio.get_running_loop()
+        self._reader = loop.create_task(self._follow(), name="sitl.sim_state")
+        if render:
+            self._renderer_task = loop.create_task(self._render_loop(), name="sitl.render")
 
     async def _follow(self) -> None:
         async for fields in self._source.messages("SIM_STATE"):
+            if self._ground_alt is None:
+                self._ground_alt = float(fields["alt"])
             self._pose = sim_state_pose(fields, *self._origin, self._ground_alt, self._clock())
+
+    @property
+    def ground_alt_m(self) -> float | None:
+        """Altitude (AMSL, m) of the ground plane the bridge renders (None before the first SIM_STATE)."""
+        return self._ground_alt
 
     async def frames(self) -> AsyncIterator[Frame]:
         """Rendered frames at `fps` from the newest true pose; skips while the camera is at the ground."""
@@ -124,9 +151,42 @@ class SitlCamera:
             if self._clock() - next_t > self._period:  # rendering is slower than fps: newest pose wins
                 next_t = self._clock()
 
+    # ---- FrameSource (companion.app) -------------------------------------------------------------
+    def want_images(self, wanted: bool) -> None:
+        """The app's hint: no images needed now (the render task pauses)."""
+        self._wanted = wanted
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        """The newest frame rendered since the last call, or None after timeout_s."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._new.wait()
+        except TimeoutError:
+            return None
+        self._new.clear()
+        return self._frame
+
+    async def _render_loop(self) -> None:
+        next_t = self._clock()
+        while not self._closed:
+            pose = self._pose
+            if self._wanted and pose is not None and -pose.down >= self._min_height:
+                t0 = time.perf_counter()
+                image = await asyncio.to_thread(self._renderer.render, pose.position(), pose.roll, pose.pitch,
+                                                pose.yaw, (pose.p, pose.q, pose.r), 1.0, pose.t)
+                self.render_ms.append((time.perf_counter() - t0) * 1000.0)
+                self._frame = Frame(pose.t, np.asarray(image, np.uint8), self._seq)
+                self._seq += 1
+                self._new.set()
+            next_t += self._period
+            await asyncio.sleep(max(0.0, next_t - self._clock()))
+            if self._clock() - next_t > self._period:  # rendering is slower than fps: newest pose wins
+                next_t = self._clock()
+
     async def close(self) -> None:
         self._closed = True
-        if self._reader is not None:
-            self._reader.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._reader
+        for task in (self._renderer_task, self._reader):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task

@@ -233,11 +233,14 @@ class GcsLink:
                 raise GcsError(f"mode {name} accepted but HEARTBEAT still shows {self.mode}")
             await asyncio.sleep(0.05)
 
-    async def arm(self, timeout_s: float = 90.0) -> None:
-        """Arm, retrying while pre-arm checks fail (EKF still settling)."""
+    async def arm(self, mode: str, timeout_s: float = 90.0) -> None:
+        """Arm in `mode`, retrying while pre-arm checks fail (EKF still settling). The mode is set again on
+        each try: ArduCopter resets it to its initial mode when its start-up ends ("ArduPilot Ready")."""
         t0 = time.monotonic()
         while True:
             try:
+                if self.mode != mode:
+                    await self.set_mode(mode)
                 await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arm", retries=0)
                 break
             except GcsError:
@@ -248,6 +251,8 @@ class GcsLink:
             if time.monotonic() - t0 > timeout_s:
                 raise GcsError("arm accepted but HEARTBEAT does not show armed")
             await asyncio.sleep(0.05)
+        if self.mode != mode:
+            raise GcsError(f"armed in {self.mode}, not {mode}")
 
     async def upload_mission(self, items: list[MissionItem], timeout_s: float = 5.0) -> None:
         """Mission upload (MISSION_COUNT, MISSION_REQUEST(_INT) per item, MISSION_ACK). items[0] is home."""

@@ -75,7 +75,8 @@ class SitlConfig:
 
     binary: Path
     mavlink_port: int = field(default_factory=free_udp_port)
-    model: str = "quad"
+    #: SITL frame model; "x" matches FRAME_CLASS 1 / FRAME_TYPE 1 of copter.parm ("quad" is SITL's plus frame)
+    model: str = "x"
     speedup: float = 10.0
     home: str = DEFAULT_HOME
     param_files: list[Path] = field(default_factory=lambda: [DEFAULT_PARAMS])

@@ -35,7 +35,8 @@ def test_lands_on_takeoff_point_and_is_deterministic(tmp_path: Path) -> None:
 
 
 def test_gust_push_triggers_recovery_climb_and_still_lands(tmp_path: Path) -> None:
-    r = fly(tmp_path, "gust", faults=[Fault("gust", state="DESCEND_MATCH", below_m=3.0, duration_s=1.5, value=9.0)])
+    # a hard push at 2 m carries the view off the keyframes: consensus is lost, the vehicle climbs
+    r = fly(tmp_path, "gust", faults=[Fault("gust", state="DESCEND_MATCH", below_m=2.0, duration_s=1.0, value=10.0)])
     assert "RECOVERY_CLIMB" in r["states"], r["states"]
     assert r["states"][-1] == "LANDED"
     assert r["landing_error_m"] < 0.3
@@ -70,5 +71,8 @@ def test_corrupt_store_after_restart_falls_back_to_autopilot_landing(tmp_path: P
     r = fly(tmp_path, "corrupt", faults=[Fault("corrupt_store", state="PASSIVE", duration_s=1.0)])
     assert r["restarts"] == 1
     assert any("teach store refused" in t for t in r["gcs"]), r["gcs"]
-    assert r["states"][-1] == "FALLBACK" and r["modes"][-1] == "LAND"
+    assert "ASCEND_RECORD" not in r["states"][3:]  # never a teach from the air
+    tr = [t for t in r["transitions"] if t["to"] == "FALLBACK"]
+    assert tr and tr[0]["event"] == "NO_TEACH_AT_HOME", r["transitions"]
+    assert r["modes"][-1] == "LAND"
     assert r["landing_error_m"] is not None

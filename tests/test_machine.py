@@ -79,6 +79,7 @@ def drive(row: Row) -> tuple[LandingMachine, list]:
     elif e is Event.RESUMED:
         m.set_teach(teach())
         outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.AUTO))))
+        assert m.state is S.PASSIVE
     elif e is Event.DISARMED:
         outs.append(m.step(inp(t, h=0.2, vehicle=vs(t, armed=False, in_air=False, h=0.2))))
     elif e is Event.TEACH_DONE:
@@ -241,3 +242,12 @@ def test_recovery_attempts_are_bounded() -> None:
             m.step(inp(t, vision=fix(t)))
     assert m.state is S.FALLBACK
     assert m.recovery_attempts == CFG.safety.recovery_max_attempts
+
+
+def test_restart_in_the_air_without_teach_never_teaches() -> None:
+    m = LandingMachine(CFG)
+    out = m.step(inp(1.0, vehicle=vs(1.0, mode=FlightMode.AUTO)))
+    assert out.state is S.PASSIVE
+    out = m.step(inp(2.0, h=8.0, vehicle=vs(2.0, mode=FlightMode.RTL, h=8.0)))
+    assert out.state is S.FALLBACK and out.transition is not None
+    assert out.transition.event is Event.NO_TEACH_AT_HOME and out.transition.action is Action.RELEASE_FALLBACK

@@ -100,8 +100,9 @@ class Row:
 
 def _rows() -> tuple[Row, ...]:
     rows = [
-        Row(S.IDLE, Event.ARMED, "armed, no stored teach", S.ASCEND_RECORD, Action.NONE),
-        Row(S.IDLE, Event.RESUMED, "armed and in the air, stored teach loaded", S.PASSIVE, Action.NONE),
+        Row(S.IDLE, Event.ARMED, "armed on the ground, no stored teach", S.ASCEND_RECORD, Action.NONE),
+        Row(S.IDLE, Event.RESUMED, "armed and already in the air (stored teach loaded, or none)", S.PASSIVE,
+            Action.NONE),
         Row(S.ASCEND_RECORD, Event.TEACH_DONE, "top keyframe taken or climb ended", S.PASSIVE, Action.NONE),
         Row(S.ASCEND_RECORD, Event.DISARMED, "disarmed before the teach ended", S.IDLE, Action.NONE),
         Row(S.PASSIVE, Event.RTL_NEAR_HOME, "RTL mode or RTL item, near home, at landing height, slow", S.RETURN,
@@ -411,8 +412,8 @@ class LandingMachine:
         v = inp.vehicle
         if v is None or not v.armed:
             return None, ""
-        if self.teach is not None and v.in_air:
-            return Event.RESUMED, f"{len(self.teach.keyframes)} keyframes"
+        if v.in_air:  # a restart in flight: never teach from the air
+            return Event.RESUMED, "no usable teach" if self.teach is None else f"{len(self.teach.keyframes)} keyframes"
         if self.teach is None:
             return Event.ARMED, ""
         return None, ""

@@ -106,6 +106,7 @@ class MipAtlas:
         self.cy0 = self.y0 + 2.5 * h - 0.5
         self.mean = float(canvas.mean())
         self._luts: dict[int, tuple[F32, F32, F32, F32]] = {}
+        self._scale_luts: dict[int, NDArray[np.int32]] = {}
 
     def lut(self, shift: int = 0) -> tuple[F32, F32, F32, F32]:
         """Per-level tables indexed by the biased float exponent e of the footprint in site texels:
@@ -118,6 +119,15 @@ class MipAtlas:
             tabs = (self.px * s, self.cx1 * s + self.cx0, self.py * s, self.cy1 * s + self.cy0)
             self._luts[key] = tuple(t.astype(np.float32).reshape(1, 256) for t in tabs)  # type: ignore[assignment]
         return self._luts[key]
+
+    def scale_lut(self, shift: int = 0) -> NDArray[np.int32]:
+        """Per-level table indexed by the biased float exponent e of the footprint in site texels:
+        (level << 23) with level = clip(e − 127 + shift, 0, max_level). Subtracting it from the bits of
+        a (nonzero, normal) float32 multiplies that float by 2^-level exactly."""
+        if shift not in self._scale_luts:
+            level = np.clip(np.arange(256) - 127 + shift, 0, self.max_level)
+            self._scale_luts[shift] = (level.astype(np.int32) << 23).reshape(1, 256)
+        return self._scale_luts[shift]
 
     def _row(self, level: int) -> int:
         return round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level))

@@ -198,8 +198,8 @@ def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float
         return None
     rng = np.random.default_rng(seed)
     thr2 = threshold_m * threshold_m
-    sx, sy = src[:, 0], src[:, 1]
-    dx, dy = dst[:, 0], dst[:, 1]
+    sx, sy = src[:, 0].astype(np.float32), src[:, 1].astype(np.float32)
+    dx, dy = dst[:, 0].astype(np.float32), dst[:, 1].astype(np.float32)
     k_cap = min(max_iterations, iterations_needed(confidence, min_inlier_ratio, sample_size))
     k_needed = k_cap
     drawn = 0
@@ -221,10 +221,9 @@ def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float
         # Residuals of every correspondence under every hypothesis: (k, n), float32 for speed.
         c32 = c.astype(np.float32)[:, None]
         s32 = s.astype(np.float32)[:, None]
-        ex = (c32 * sx.astype(np.float32) - s32 * sy.astype(np.float32)
-              + t[:, 0, None].astype(np.float32) - dx.astype(np.float32))
-        ey = (s32 * sx.astype(np.float32) + c32 * sy.astype(np.float32)
-              + t[:, 1, None].astype(np.float32) - dy.astype(np.float32))
+        t32 = t.astype(np.float32)
+        ex = c32 * sx - s32 * sy + (t32[:, 0, None] - dx)
+        ey = s32 * sx + c32 * sy + (t32[:, 1, None] - dy)
         d2 = ex * ex + ey * ey
         inl = d2 < thr2
         count = inl.sum(axis=1)

@@ -1,0 +1,133 @@
+"""`companion experiment NAME`: the thesis' chapter-4 experiments in the built-in simulator.
+
+NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, or all (every experiment
+in one pool of worker processes, then docs/results.md). Each writes a markdown table, CSV files and PNG
+plots into --out/NAME; --json prints the table as one JSON object on the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from companion.experiments import EXPERIMENTS
+from companion.experiments.runner import (
+    Report,
+    json_line,
+    markdown_table,
+    run_specs,
+    save_results,
+    write_report,
+)
+from companion.ports import CompanionError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", choices=[*EXPERIMENTS, "all"], help="experiment to run")
+    p.add_argument("--trials", type=int, help="trials per condition (default: each experiment's own)")
+    p.add_argument("--out", default="runs/experiments", help="output folder (one subfolder per experiment)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
+    p.add_argument("--data", help="folder of ground photographs (default: ../shared/data beside the repository)")
+    p.add_argument("--docs", default="docs", help="with `all`: folder receiving results.md and results/*.png")
+    p.add_argument("--keep", action="store_true", help="keep keyframe stores and frames of every flight (~25 MB each)")
+    p.add_argument("--analyse-only", action="store_true",
+                   help="rebuild tables and plots from the trials.json of an earlier run in --out (no flying)")
+    p.add_argument("--json", action="store_true", help="print the table(s) as one JSON object on the last line")
+
+
+def _module(name: str) -> ModuleType:
+    return importlib.import_module(EXPERIMENTS[name])
+
+
+def _command(name: str, trials: int | None) -> str:
+    return f"companion experiment {name}" + (f" --trials {trials}" if trials else "")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.trials is not None and args.trials < 1:
+        print("--trials must be at least 1", file=sys.stderr)
+        return 2
+    names = list(EXPERIMENTS) if args.name == "all" else [args.name]
+    out = Path(args.out)
+    counts = {n: args.trials or _module(n).DEFAULT_TRIALS for n in names}
+    t0 = time.monotonic()
+    try:
+        results = _load(names, out) if args.analyse_only else _fly(names, counts, out, args)
+    except (CompanionError, ValueError, OSError) as e:
+        print(f"experiment: {e}", file=sys.stderr)
+        return 1
+    wall = time.monotonic() - t0
+    reports: dict[str, Report] = {}
+    for n in names:
+        rep = _module(n).analyse(results[n], out / n)
+        rep.command = _command(n, args.trials)
+        write_report(rep, out / n)
+        reports[n] = rep
+        print(f"\n## {rep.title}\n\n{markdown_table(rep.columns, rep.rows)}\n")
+        for note in rep.notes:
+            print(note)
+        print(f"(tables, CSV and plots in {out / n})")
+    flights = sum(len(v) for v in results.values())
+    if args.name == "all":
+        from companion.experiments.results_doc import write_results_doc
+
+        doc = write_results_doc(reports, Path(args.docs), counts, flights, wall, args.trials, out,
+                                analysed_only=args.analyse_only)
+        print(f"\nwrote {doc}")
+    if args.json:
+        payload: dict[str, Any] = reports[names[0]].to_json() if len(names) == 1 else \
+            {"experiments": {n: r.to_json() for n, r in reports.items()}}
+        payload["flights"] = flights
+        payload["wall_time_s"] = round(wall, 1)
+        print(json_line(payload))
+    return 0
+
+
+def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Namespace) -> dict[str, list[dict[str, Any]]]:
+    data = Path(args.data) if args.data else None
+    plans = {}
+    for n in names:
+        if n == "lens" and "environments" in names:
+            continue  # in `all` the lens study re-sees the first environment flights instead of flying its own
+        plans[n] = _module(n).plan(counts[n], out, data)
+    if "lens" in names and "environments" in names:
+        from companion.experiments import lens
+
+        lens.attach(plans["environments"], min(counts["lens"], counts["environments"]))
+    specs = [s for ss in plans.values() for s in ss]
+    for s in specs:
+        s.keep = args.keep
+    # the lens re-seen flights are the longest: start them first so the pool ends evenly
+    specs.sort(key=lambda s: not s.post)
+    for n in plans:
+        shutil.rmtree(out / n, ignore_errors=True)
+    print(f"{len(specs)} flights in {args.jobs} processes: "
+          + ", ".join(f"{n} {len(p)}" for n, p in plans.items()), file=sys.stderr)
+    flown = run_specs(specs, jobs=args.jobs, label=args.name)
+    results: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+    for r in flown:
+        results[r["experiment"]].append(r)
+    if "lens" in names and "environments" in names:
+        results["lens"] = [r for r in results["environments"] if "lens" in r]
+    for n, rs in results.items():
+        rs.sort(key=lambda r: (str(r.get("group")), int(r.get("index", 0))))
+        save_results(rs, out / n / "trials.json")
+    return results
+
+
+def _load(names: list[str], out: Path) -> dict[str, list[dict[str, Any]]]:
+    results = {}
+    for n in names:
+        p = out / n / "trials.json"
+        try:
+            results[n] = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{p}: no results of an earlier run ({e})") from None
+    return results

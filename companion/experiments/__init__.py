@@ -1,0 +1,18 @@
+"""The thesis' evaluation (chapter 4) reproduced in the built-in simulator.
+
+One module per experiment; each exposes `NAME`, `TITLE`, `DEFAULT_TRIALS`, `plan(trials, out, data)`
+(the flights to fly, as `TrialSpec`s) and `analyse(results, out)` (tables, CSV and plots as a
+`Report`). `runner` flies the plans in parallel processes; `results_doc` writes docs/results.md.
+These are development tools: some experiments read the ground photographs in ../shared/data.
+"""
+
+from __future__ import annotations
+
+#: experiment name -> module, in the order `all` runs them
+EXPERIMENTS: dict[str, str] = {
+    "sim-offsets": "companion.experiments.sim_offsets",
+    "environments": "companion.experiments.environments",
+    "lens": "companion.experiments.lens",
+    "scene-change": "companion.experiments.scene_change",
+    "failure-cases": "companion.experiments.failure_cases",
+}

@@ -1,0 +1,180 @@
+"""The thesis' three observed failure cases (§5.1), each flown with our mitigation on and off.
+
+* height-step — a sudden change of ground height: a 0.6 m raised deck (3 × 3 m) whose edge is 0.3 m from
+  the takeoff point, on the side of the takeoff climb, so keyframes and landing frames see two ground
+  levels and the rangefinder jumps between them. Mitigation: the innovation gate on visual fixes
+  (safety.gate_sigma 4 σ; off: 100 σ).
+* aggressive-takeoff — roll/pitch rocked by ±12° at 8 Hz (peak body rates 600–780 °/s, blurred
+  frames) in bursts of 0.75 s every 1.5 s through the climb. Mitigation: the teach gates that skip
+  frames taken at high body rate or tilt (teach.max_body_rate_dps 60, max_tilt_deg 15; off: 1000, 60).
+* large-scene-change — the van 4 ft from the takeoff point moved to 16 ft (still in view: the thesis'
+  short-med case). Mitigations: ambiguity rejection in the fit (vision.ambiguity_ratio 0.7; off: 1.0),
+  the innovation gate (as above) and the recovery climb (safety.recovery_max_attempts 3; off: 0).
+
+On and off fly the same seeds, so each pair differs only in the mitigation. Packaged assets only.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.experiments.data import climb_bearing, lawn_world
+from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, median, share
+from companion.experiments.scene_change import van_setup
+from companion.sim.harness import Fault, Scenario
+
+NAME = "failure-cases"
+TITLE = "The thesis' failure cases, with our mitigations on and off"
+DEFAULT_TRIALS = 3  # per case and arm
+CASES: dict[str, dict[str, Any]] = {
+    "height-step": {
+        "what": "0.6 m raised deck beside the takeoff point",
+        "mitigation": "innovation gate on visual fixes",
+        "off": {"safety": {"gate_sigma": 100.0}},
+    },
+    "aggressive-takeoff": {
+        "what": "±12° roll/pitch wobble at 8 Hz in bursts during the climb (blurred frames)",
+        "mitigation": "teach skips frames at high body rate or tilt",
+        "off": {"teach": {"max_body_rate_dps": 1000.0, "max_tilt_deg": 60.0}},
+    },
+    "large-scene-change": {
+        "what": "van moved from 4 ft to 16 ft after takeoff",
+        "mitigation": "ambiguity rejection + innovation gate + recovery climb",
+        "off": {"vision": {"ambiguity_ratio": 1.0}, "safety": {"gate_sigma": 100.0, "recovery_max_attempts": 0}},
+    },
+}
+ARMS = ("on", "off")
+DECK = {"length_m": 3.0, "width_m": 3.0, "height_m": 0.6, "gap_m": 0.3}
+WOBBLE = {"amplitude_deg": 12.0, "hz": 8.0, "burst_s": 0.75, "period_s": 1.5, "from_s": 2.5, "until_s": 16.0}
+
+
+def wobble_faults(seed: int) -> list[Fault]:
+    """Bursts of wobble through the climb (times seeded so bursts fall at different heights per trial)."""
+    w = WOBBLE
+    t = w["from_s"] + float(np.random.default_rng(seed).uniform(0, w["period_s"]))
+    out = []
+    while t < w["until_s"]:
+        out.append(Fault("wobble", t=t, duration_s=w["burst_s"], value=w["amplitude_deg"], hz=w["hz"]))
+        t += w["period_s"]
+    return out
+
+
+def case_setup(case: str, seed: int) -> tuple[Scenario, str]:
+    """The scenario and world file of one trial of a case."""
+    base = Scenario(seed=seed, wind_m_s=3.0, gust_m_s=5.0, path="diagonal", fly_out_m=20.0)
+    if case == "height-step":
+        b = climb_bearing(base)
+        d = DECK["gap_m"] + DECK["length_m"] / 2
+        patch = {"name": "deck", "north": d * math.cos(b), "east": d * math.sin(b), "yaw_deg": math.degrees(b),
+                 "length_m": DECK["length_m"], "width_m": DECK["width_m"], "height_m": DECK["height_m"]}
+        return base, lawn_world(seed, patches=[patch])
+    if case == "aggressive-takeoff":
+        return replace(base, faults=wobble_faults(seed)), lawn_world(seed)
+    if case == "large-scene-change":
+        box, fault, _ = van_setup(base, 4.0, 16.0)
+        return replace(base, faults=[fault]), lawn_world(seed, boxes=[box])
+    raise ValueError(f"unknown failure case {case!r} ({', '.join(CASES)})")
+
+
+def plan(trials: int, out: Path, data: Path | None = None) -> list[TrialSpec]:
+    specs = []
+    for c, case in enumerate(CASES):
+        for i in range(trials):
+            seed = 5000 + 100 * c + i
+            sc, world = case_setup(case, seed)
+            for arm in ARMS:
+                cfg = CASES[case]["off"] if arm == "off" else {}
+                specs.append(TrialSpec(NAME, f"{case}/{arm}", i, sc, str(out / NAME / case / arm / f"trial_{i:03d}"),
+                                       config=cfg, world_toml=world, baseline=False,
+                                       tags={"case": case, "arm": arm}))
+    return specs
+
+
+def keyframes(r: dict[str, Any]) -> int | None:
+    for t in r.get("transitions", []):
+        if t.get("event") == "TEACH_DONE":
+            m = re.match(r"(\d+)", str(t.get("detail", "")))
+            return int(m.group(1)) if m else None
+    return None
+
+
+def analyse(results: list[dict[str, Any]], out: Path) -> Report:
+    groups = by_group(results)
+    cols = ["case", "mitigation", "arm", "trials", "landed", "mean (cm)", "median (cm)", "max (cm)", "≤ 10 cm",
+            "≤ 30 cm", "fallbacks", "keyframes", "landing NoFix %", "paired Δ off − on (cm)"]
+    rows: list[list[Any]] = []
+    summary: dict[str, Any] = {"cases": {}}
+    for case, info in CASES.items():
+        on, off = groups.get(f"{case}/on", []), groups.get(f"{case}/off", [])
+        pairs = {r["index"]: r for r in on}
+        deltas = [100 * (r["landing_error_m"] - pairs[r["index"]]["landing_error_m"]) for r in off
+                  if r["index"] in pairs and r.get("landing_error_m") is not None
+                  and pairs[r["index"]].get("landing_error_m") is not None]
+        worse_off = sum(d > 0 for d in deltas)
+        for arm, rs in (("on", on), ("off", off)):
+            e = errors(rs)
+            att = sum(r.get("landing_attempts") or 0 for r in rs)
+            nof = sum(r.get("landing_nofix") or 0 for r in rs)
+            kf = [k for k in (keyframes(r) for r in rs) if k is not None]
+            rows.append([case, info["mitigation"], arm, len(rs), len(e), 100 * mean(e), 100 * median(e),
+                         100 * max(e) if e else math.nan, f"{100 * share(x <= 0.1 for x in e):.0f} %" if e else "–",
+                         f"{100 * share(x <= 0.3 for x in e):.0f} %" if e else "–",
+                         sum("FALLBACK" in r.get("states", []) for r in rs), mean(kf),
+                         100.0 * nof / att if att else math.nan, mean(deltas) if arm == "off" else None])
+        e_on, e_off = errors(on), errors(off)
+        summary["cases"][case] = {
+            "on_mean_m": mean(e_on), "off_mean_m": mean(e_off), "on_landed": len(e_on), "off_landed": len(e_off),
+            "on_fallbacks": sum("FALLBACK" in r.get("states", []) for r in on),
+            "off_fallbacks": sum("FALLBACK" in r.get("states", []) for r in off),
+            "paired_mean_delta_cm": mean(deltas), "pairs": len(deltas), "pairs_worse_off": worse_off}
+    tcols = ["case", "arm", "trial", "seed", "error (m)", "keyframes", "landing NoFix %", "states", "faults"]
+    trows = [[r.get("tags", {}).get("case"), r.get("tags", {}).get("arm"), r["index"], r.get("seed"),
+              r.get("landing_error_m"), keyframes(r), r.get("landing_failed_pct"),
+              ">".join(s[:4] for s in r.get("states", [])), len(r.get("faults", []))] for r in results]
+    plots = [_plot(groups, out / "failure_cases.png")]
+    notes = []
+    for case, info in CASES.items():
+        s = summary["cases"][case]
+        notes.append(f"**{case}** ({info['what']}; mitigation: {info['mitigation']}): mean "
+                     f"{fmt(100 * s['on_mean_m'], 1)} cm with it, {fmt(100 * s['off_mean_m'], 1)} cm without; paired "
+                     f"difference {fmt(s['paired_mean_delta_cm'], 1)} cm over {s['pairs']} pairs "
+                     f"({s['pairs_worse_off']} worse without); fallbacks {s['on_fallbacks']} with, "
+                     f"{s['off_fallbacks']} without.")
+    thesis = ("Thesis §5.1: \"There have been three observed failure cases, if the ground plane has a sudden large change "
+              "in height, when there is an aggressive roll or pitch during the takeoff and an image is recorded, and "
+              "when the scene has a large amount of change.\" No figures are given for them.")
+    return Report(NAME, TITLE, cols, rows, summary, tcols, trows, plots, notes, thesis)
+
+
+def _plot(groups: dict[str, list[dict[str, Any]]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    pos, labels, data = [], [], []
+    for c, case in enumerate(CASES):
+        for a, arm in enumerate(ARMS):
+            pos.append(3 * c + a + 1)
+            labels.append(f"{case}\n{arm}")
+            data.append([100 * x for x in errors(groups.get(f"{case}/{arm}", []))])
+    ax.boxplot([d if d else [math.nan] for d in data], positions=pos, widths=0.6)
+    for p, d in zip(pos, data, strict=True):
+        ax.plot([p] * len(d), d, "k.", ms=5, alpha=0.6)
+    ax.set_xticks(pos, labels, fontsize=8)
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_ylabel("landing error (cm)")
+    ax.set_title("mitigation on vs off (same seeds)")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,340 @@
+"""What the SITL landing tests share: one SITL vehicle, the test's ground-station link, the camera
+bridge, and the companion application run with its real adapters.
+
+- SITL's SERIAL0 belongs to the companion (MavsdkVehicle + MavlinkRangefinder inside `App`); SERIAL1 is
+  the test's pymavlink ground station (gcs_link.py): parameters, mission, arming, "pilot" mode changes,
+  the GPS glitch ramp and SITL's ground truth (SIM_STATE).
+- The camera bridge renders from SIM_STATE and is the app's FrameSource; it lives outside the
+  companion, like a real camera, so killing the companion leaves it running.
+- Speed: rendering (~40-90 ms per frame) and vision share two cores with SITL, so the flight phases
+  in which the app uses its camera (takeoff teach, the landing) run at `vision_speedup` (real time),
+  the rest (EKF settling, the mission's cruise) faster. SIM_SPEEDUP is changed at run time.
+- Landing error: the true touchdown point (SIM_STATE) against the true takeoff point (SIM_STATE at
+  arming), never the drifting EKF.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from companion.app import App, RunResult
+from companion.config import CameraConfig, Config, RangefinderConfig, VehicleConfig
+from companion.io.mavlink_rangefinder import MavlinkRangefinder
+from companion.io.mavsdk_vehicle import MavsdkVehicle
+from companion.sim.render import Renderer
+from companion.sim.world import World
+from companion.teach.store import KeyframeStore
+from companion.vision.camera import calibration_hash, load_camera
+from companion.vision.localizer import Localizer
+from sitl_tests.camera_bridge import SitlCamera
+from sitl_tests.gcs_link import MAV, GcsLink, MissionItem, offset_latlon
+from sitl_tests.launcher import DEFAULT_PARAMS, HERE, SitlProcess, free_udp_port
+
+log = logging.getLogger("sitl_tests.rig")
+
+LANDING_PARAMS = HERE / "landing.parm"
+MSG_GLOBAL_POSITION_INT = 33
+MSG_MISSION_CURRENT = 42
+METRES_PER_DEG_LAT = 6378137.0 * math.pi / 180.0
+#: mission: take off to this height (m), fly out to waypoints this far (m), come back with an RTL item
+MISSION_ALT_M = 10.0
+FLY_OUT_M = 30.0
+RTL_SEQ = 4
+
+
+@dataclass(frozen=True, slots=True)
+class Weather:
+    """Wind (SIM_WIND_*, constant with height) and the slow GPS drift ramped in during the cruise."""
+
+    wind_m_s: float = 3.0
+    wind_from_deg: float = 60.0
+    turbulence: float = 0.5
+    drift_north_m: float = 1.6
+    drift_east_m: float = -1.3
+    drift_ramp_s: float = 12.0  # SITL seconds
+
+    def params(self) -> dict[str, float]:
+        return {"SIM_WIND_SPD": self.wind_m_s, "SIM_WIND_DIR": self.wind_from_deg, "SIM_WIND_T": 1,
+                "SIM_WIND_TURB": self.turbulence}
+
+    @property
+    def drift_m(self) -> float:
+        return math.hypot(self.drift_north_m, self.drift_east_m)
+
+
+def landing_config(url: str, fps: float) -> Config:
+    """The app's configuration for SITL: defaults, plus the link, DISTANCE_SENSOR, the camera rate."""
+    return Config(vehicle=VehicleConfig(url=url, connect_timeout_s=60.0, command_timeout_s=3.0),
+                  rangefinder=RangefinderConfig(kind="mavlink"), camera=CameraConfig(fps=fps))
+
+
+@dataclass
+class Life:
+    """One run of the companion process: its own MAVSDK link, rangefinder and App, as a task."""
+
+    app: App
+    vehicle: MavsdkVehicle
+    task: asyncio.Task[RunResult]
+    records: list[dict[str, Any]] = field(default_factory=list)
+    killed: bool = False
+
+    @property
+    def states(self) -> list[str]:
+        """Landing states visited, starting with IDLE."""
+        return ["IDLE", *self.app.result.states]
+
+    @property
+    def state(self) -> str:
+        return self.app.machine.state.value
+
+
+class Rig:
+    """One SITL vehicle with a ground-station link and the camera bridge; starts companion lives."""
+
+    def __init__(self, proc: SitlProcess, gcs: GcsLink, camera: SitlCamera, workdir: Path, cfg: Config,
+                 vision_speedup: float, cruise_speedup: float) -> None:
+        self.proc = proc
+        self.gcs = gcs
+        self.camera = camera
+        self.workdir = workdir
+        self.cfg = cfg
+        self.vision_speedup = vision_speedup
+        self.cruise_speedup = cruise_speedup
+        self.store_path = workdir / "teach.sqlite"
+        self.lives: list[Life] = []
+        self.takeoff_truth: tuple[float, float] | None = None
+        self.speedup = proc.config.speedup
+        self._lens = load_camera(cfg.camera.calibration)
+        self.t0 = time.monotonic()
+
+    # ---- set-up ----------------------------------------------------------------------------------
+    @classmethod
+    async def start(cls, sitl: Callable[..., SitlProcess], workdir: Path, params: dict[str, float], *,
+                    vision_speedup: float, cruise_speedup: float, fps: float = 15.0,
+                    with_camera: bool = True) -> Rig:
+        gcs_port = free_udp_port()
+        proc = sitl(speedup=cruise_speedup, param_files=[DEFAULT_PARAMS, LANDING_PARAMS], params=params,
+                    serials={1: f"udpclient:127.0.0.1:{gcs_port}"})
+        gcs = GcsLink(gcs_port)
+        cfg = landing_config(proc.config.url, fps)
+        lens = load_camera(cfg.camera.calibration)
+        renderer = Renderer(lens, World.default()) if with_camera else _NoRenderer()
+        camera = SitlCamera(gcs, renderer, proc.config.home, fps=fps, pose_rate_hz=50.0, min_height_m=0.15)
+        rig = cls(proc, gcs, camera, workdir, cfg, vision_speedup, cruise_speedup)
+        try:
+            if with_camera:  # the first renders build the renderer's caches (~1 s): not during the takeoff
+                for h in (0.3, 8.0):
+                    await asyncio.to_thread(renderer.render, np.array([0.0, 0.0, -h]), 0.0, 0.0, 0.0)
+            await gcs.wait_heartbeat(60.0)
+            await camera.start(render=with_camera)
+            await gcs.set_message_rate(MSG_GLOBAL_POSITION_INT, 10.0, "GLOBAL_POSITION_INT")
+            await gcs.set_message_rate(MSG_MISSION_CURRENT, 4.0, "MISSION_CURRENT")
+            await rig.until(lambda: camera.truth is not None and "GLOBAL_POSITION_INT" in gcs.latest, 30.0,
+                            "SIM_STATE and GLOBAL_POSITION_INT on the test link")
+        except BaseException:
+            await rig.close()
+            raise
+        return rig
+
+    async def close(self) -> None:
+        for life in self.lives:
+            if not life.task.done():
+                life.task.cancel()
+            await asyncio.gather(life.task, return_exceptions=True)
+            await life.vehicle.close()
+        await self.camera.close()
+        self.gcs.close()
+
+    # ---- the companion ---------------------------------------------------------------------------
+    async def start_companion(self, max_duration_s: float = 600.0) -> Life:
+        """A new companion process: new MAVSDK link on SERIAL0, new App, the same keyframe store."""
+        vehicle = MavsdkVehicle(self.cfg.vehicle)
+        rangefinder = MavlinkRangefinder(vehicle, self.cfg.rangefinder)
+        records: list[dict[str, Any]] = []
+
+        def hook(rec: dict[str, Any]) -> None:
+            truth = self.camera.truth
+            if truth is not None:
+                rec["truth"] = [truth.north, truth.east, -truth.down]
+            rec["wall_t"] = time.monotonic() - self.t0
+            records.append(rec)
+
+        app = App(self.cfg, vehicle=vehicle, frames=self.camera, rangefinder=rangefinder,
+                  localizer=Localizer(self._lens, self.cfg.vision), store_path=self.store_path,
+                  calibration_hash=calibration_hash(self._lens), record_dir=self.workdir / f"life{len(self.lives)}",
+                  exit_when_done=True, frame_hook=hook, max_duration_s=max_duration_s)
+        task = asyncio.get_running_loop().create_task(app.run(), name=f"companion{len(self.lives)}")
+        life = Life(app, vehicle, task, records)
+        self.lives.append(life)
+        await self.until(lambda: vehicle.state() is not None or task.done(), 90.0, "the companion connected")
+        if task.done():
+            task.result()  # raises what stopped it
+        return life
+
+    async def kill(self, life: Life) -> None:
+        """The companion process dies: its tasks stop and its link goes silent (no setpoints)."""
+        life.killed = True
+        life.task.cancel()
+        await asyncio.gather(life.task, return_exceptions=True)
+        await life.vehicle.close()
+
+    async def finish(self, life: Life, timeout_s: float) -> RunResult:
+        """Wait for the app to end by itself (exit_when_done), then close its link."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                result = await asyncio.shield(life.task)
+        except TimeoutError:
+            pytest.fail(f"the companion did not finish within {timeout_s:.0f} s; states {life.states}, "
+                        f"now {life.state}; {self.describe()}")
+        await life.vehicle.close()
+        return result
+
+    async def stop(self, life: Life) -> None:
+        life.app.stop()
+        await asyncio.gather(life.task, return_exceptions=True)
+        await life.vehicle.close()
+
+    # ---- the vehicle, seen by the test ------------------------------------------------------------
+    def truth_ne(self) -> tuple[float, float]:
+        t = self.camera.truth
+        assert t is not None
+        return t.north, t.east
+
+    def true_height(self) -> float:
+        t = self.camera.truth
+        assert t is not None
+        return -t.down
+
+    def true_error(self) -> float:
+        """Horizontal distance of the vehicle from the true takeoff point (m)."""
+        assert self.takeoff_truth is not None
+        n, e = self.truth_ne()
+        return math.hypot(n - self.takeoff_truth[0], e - self.takeoff_truth[1])
+
+    def ekf_error(self) -> float:
+        """Horizontal distance between where the EKF puts the vehicle and where it is (m)."""
+        gp = self.gcs.latest["GLOBAL_POSITION_INT"]
+        home = [float(x) for x in self.proc.config.home.split(",")]
+        n = (gp.lat * 1e-7 - home[0]) * METRES_PER_DEG_LAT
+        e = (gp.lon * 1e-7 - home[1]) * METRES_PER_DEG_LAT * math.cos(math.radians(home[0]))
+        tn, te = self.truth_ne()
+        return math.hypot(n - tn, e - te)
+
+    def sim_time(self) -> float:
+        """SITL's own clock (s since boot), from GLOBAL_POSITION_INT."""
+        return float(self.gcs.latest["GLOBAL_POSITION_INT"].time_boot_ms) / 1000.0
+
+    def mission_seq(self) -> int:
+        mc = self.gcs.latest.get("MISSION_CURRENT")
+        return -1 if mc is None else int(mc.seq)
+
+    def horizontal_speed(self) -> float:
+        gp = self.gcs.latest["GLOBAL_POSITION_INT"]
+        return math.hypot(gp.vx, gp.vy) / 100.0
+
+    def describe(self) -> str:
+        t = self.camera.truth
+        where = "no truth" if t is None else f"true N {t.north:.2f} E {t.east:.2f} h {-t.down:.2f}"
+        return f"mode {self.gcs.mode}, armed {self.gcs.armed}, {where}, mission item {self.mission_seq()}"
+
+    async def until(self, pred: Callable[[], bool], timeout_s: float, what: str) -> float:
+        """Wait (wall seconds) for a condition; fails the test with the vehicle's state on timeout."""
+        t0 = time.monotonic()
+        while not pred():
+            if time.monotonic() - t0 > timeout_s:
+                pytest.fail(f"{what}: not within {timeout_s:.0f} s ({self.describe()})")
+            await asyncio.sleep(0.05)
+        return time.monotonic() - t0
+
+    async def sim_sleep(self, seconds: float) -> None:
+        """Sleep for `seconds` of SITL time."""
+        end = self.sim_time() + seconds
+        while self.sim_time() < end:
+            await asyncio.sleep(0.02)
+
+    async def set_speedup(self, speedup: float) -> None:
+        if speedup != self.speedup:
+            await self.gcs.set_param("SIM_SPEEDUP", speedup)
+            self.speedup = speedup
+
+    # ---- flying ---------------------------------------------------------------------------------
+    def mission(self) -> list[MissionItem]:
+        """Take off to MISSION_ALT_M, two waypoints FLY_OUT_M out, RTL (seq RTL_SEQ). Item 0 is home."""
+        lat, lon, *_ = (float(x) for x in self.proc.config.home.split(","))
+        return [
+            MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, lat, lon, 0.0, frame=MAV.MAV_FRAME_GLOBAL),
+            MissionItem(MAV.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, MISSION_ALT_M),
+            MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, *offset_latlon(lat, lon, FLY_OUT_M, 0.0), MISSION_ALT_M),
+            MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, *offset_latlon(lat, lon, FLY_OUT_M, 10.0), MISSION_ALT_M),
+            MissionItem(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH),
+        ]
+
+    async def arm_for_takeoff(self) -> None:
+        """GUIDED, arm (waits out the EKF's settling), then real time for the teach; records the true takeoff point."""
+        await self.gcs.arm("GUIDED")
+        self.takeoff_truth = self.truth_ne()
+        await self.set_speedup(self.vision_speedup)
+
+    async def start_mission(self) -> None:
+        """Upload the mission, arm in GUIDED and start it in AUTO (takeoff item first)."""
+        await self.gcs.upload_mission(self.mission())
+        await self.arm_for_takeoff()
+        await self.gcs.set_mode("AUTO")
+        await self.gcs.command(MAV.MAV_CMD_MISSION_START, 0, 0, what="mission start")
+
+    async def guided_takeoff(self, alt_m: float) -> None:
+        await self.arm_for_takeoff()
+        await self.gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m, what="takeoff")
+
+    async def ramp_drift(self, weather: Weather) -> None:
+        """Ramp SIM_GPS1_GLTCH_X/Y (degrees) to the weather's drift over drift_ramp_s of SITL time,
+        slowly enough that the EKF follows the GPS instead of rejecting it as a glitch."""
+        steps = max(1, round(weather.drift_ramp_s / 0.5))
+        lat = float(self.proc.config.home.split(",")[0])
+        for k in range(1, steps + 1):
+            f = k / steps
+            await self.gcs.set_param("SIM_GPS1_GLTCH_X", f * weather.drift_north_m / METRES_PER_DEG_LAT)
+            await self.gcs.set_param("SIM_GPS1_GLTCH_Y", f * weather.drift_east_m /
+                                     (METRES_PER_DEG_LAT * math.cos(math.radians(lat))))
+            await self.sim_sleep(weather.drift_ramp_s / steps)
+
+    async def cruise_then_return(self, weather: Weather, timeout_s: float) -> None:
+        """After the teach: cruise fast with the drift ramping in, back to real time once the RTL item runs."""
+        await self.set_speedup(self.cruise_speedup)
+        await self.ramp_drift(weather)
+        await self.until(lambda: self.mission_seq() >= RTL_SEQ, timeout_s, "the mission's RTL item")
+        await self.set_speedup(self.vision_speedup)
+
+    async def land_and_disarm(self, timeout_s: float) -> None:
+        """The test ends the flight: the autopilot's LAND, fast, until disarmed."""
+        if self.gcs.armed:
+            if self.gcs.mode != "LAND":
+                await self.gcs.set_mode("LAND")
+            await self.set_speedup(self.cruise_speedup)
+            await self.until(lambda: not self.gcs.armed, timeout_s, "landed and disarmed")
+
+
+def store_keyframes(path: Path) -> list[Any]:
+    """The keyframes on disk (what a restarted companion would load)."""
+    store = KeyframeStore.open(path)
+    try:
+        return store.load()
+    finally:
+        store.close()
+
+
+class _NoRenderer:
+    """The plain-RTL flights need SITL's truth but no images."""
+
+    def render(self, *args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("no camera in this flight")

@@ -1,0 +1,263 @@
+"""The unchanged companion application flying ArduCopter SITL (issue 5, item 3).
+
+(a) takeoff teach: keyframes recorded into the store while the app is in ASCEND_RECORD;
+(b) a mission 30 m out with an RTL item, GPS drift and wind: precision landing on the true takeoff
+    point, against the autopilot's own RTL in the same conditions;
+(c) the pilot changes mode mid-descent: control released at once, the pilot's mode stays;
+(d) the companion dies mid-descent: ArduCopter's GUIDED timeout stops the vehicle; a restarted
+    companion (new process, same keyframe store) resumes and lands.
+
+Each test flies a fresh SITL instance (parameters from copter.parm + landing.parm + the test's own),
+so no parameter outlives its test. Errors are true positions from SIM_STATE, never the EKF's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sitl_tests.landing_rig import RTL_SEQ, Life, Rig, Weather, store_keyframes
+from sitl_tests.launcher import SitlProcess
+
+pytestmark = [pytest.mark.sitl, pytest.mark.slow]
+
+#: SITL speed while the app uses its camera (takeoff teach, landing), and otherwise
+VISION_SPEEDUP = 1.0
+CRUISE_SPEEDUP = 5.0
+NOMINAL = ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M", "FINAL_DESCENT", "LANDED"]
+PRECISION_LIMIT_M = 0.3
+GUID_TIMEOUT_S = 3.0  # copter.parm
+
+
+def landing_states(states: list[str]) -> list[str]:
+    """States with recovery climbs folded: DESCEND_MATCH -> RECOVERY_CLIMB -> DESCEND_MATCH is one descent."""
+    out: list[str] = []
+    for s in states:
+        if s != "RECOVERY_CLIMB" and (not out or out[-1] != s):
+            out.append(s)
+    return out
+
+
+def transition(life: Life, to: str) -> dict[str, Any]:
+    found = [t for t in life.app.result.transitions if t["to"] == to]
+    assert found, f"no transition to {to}: {life.app.result.transitions}"
+    return found[0]
+
+
+async def fly_to_landing(rig: Rig, life: Life, weather: Weather | None) -> None:
+    """Mission with teach, cruise (with the drift ramp), RTL item; returns once the app has taken over."""
+    await rig.start_mission()
+    await rig.until(lambda: life.state == "PASSIVE", 240, "the teach finished (PASSIVE)")
+    assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
+    assert life.vehicle.mission_commands.get(RTL_SEQ) == 20, "the companion does not know the mission's RTL item"
+    await rig.cruise_then_return(weather or Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5), 120)
+    await rig.until(lambda: life.state not in ("PASSIVE",), 120, "the companion took over after RTL")
+    assert life.states[:4] == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN"], life.states
+
+
+async def descending_below(rig: Rig, life: Life, height_m: float, timeout_s: float) -> None:
+    """Wait until the app is descending (matching, and sinking faster than 0.3 m/s) below height_m."""
+    def descending() -> bool:
+        sinking = rig.gcs.latest["GLOBAL_POSITION_INT"].vz > 30  # cm/s, down
+        return life.state == "DESCEND_MATCH" and rig.true_height() < height_m and sinking
+
+    await rig.until(lambda: descending() or life.state in ("FALLBACK", "LANDED"), timeout_s,
+                    f"matched descent below {height_m} m")
+    assert life.state == "DESCEND_MATCH", f"{life.states}: {life.app.result.transitions[-1]}"
+
+
+# ---------------------------------------------------------------------------------------------------- (a)
+@pytest.mark.timeout(360)
+async def test_takeoff_records_keyframes(sitl: Callable[..., SitlProcess], tmp_path: Path) -> None:
+    t_wall = time.monotonic()
+    rig = await Rig.start(sitl, tmp_path, {}, vision_speedup=VISION_SPEEDUP, cruise_speedup=CRUISE_SPEEDUP)
+    try:
+        life = await rig.start_companion()
+        assert life.state == "IDLE" and life.vehicle.link_ok
+        assert not rig.store_path.exists()
+        await rig.guided_takeoff(10.0)
+        await rig.until(lambda: life.state == "ASCEND_RECORD", 10, "ASCEND_RECORD on arming")
+        await rig.until(lambda: rig.store_path.exists(), 60, "the keyframe store created")
+        await rig.until(lambda: life.state != "ASCEND_RECORD", 240, "the teach finished")
+        assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
+        assert transition(life, "PASSIVE")["event"] == "TEACH_DONE"
+
+        kfs = store_keyframes(rig.store_path)
+        heights = [k.info.height_m for k in kfs]
+        fine = [h for h in heights if h <= 2.0]
+        assert len(kfs) >= 30, heights
+        assert len(fine) >= 12, heights
+        assert heights == sorted(heights)
+        assert heights[0] <= 0.7 and heights[-1] >= 7.2, heights  # the anchor: the first frame above 0.2 m
+        assert all(k.descriptors.shape[0] >= 30 for k in kfs)
+        # no drift yet: the anchor (first keyframe) is where the vehicle took off
+        anchor = kfs[0].info
+        assert rig.takeoff_truth is not None
+        assert math.hypot(anchor.north - rig.takeoff_truth[0], anchor.east - rig.takeoff_truth[1]) < 0.3
+        assert any(t.startswith("PL teach done") for t in rig.gcs.texts), rig.gcs.texts[-10:]
+
+        await rig.land_and_disarm(120)
+        await rig.until(lambda: life.state == "IDLE", 10, "the app back in IDLE after disarming")
+        await rig.stop(life)
+        assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "IDLE"]
+        assert life.vehicle.stats.setpoints_sent == 0  # it only watched
+    finally:
+        await rig.close()
+    print(f"\nSITL (a) teach: {len(kfs)} keyframes ({len(fine)} at or below 2 m), "
+          f"heights {heights[0]:.2f}..{heights[-1]:.2f} m, wall {time.monotonic() - t_wall:.0f} s")
+
+
+# ---------------------------------------------------------------------------------------------------- (b)
+WEATHER = Weather()
+
+
+async def plain_rtl_error(sitl: Callable[..., SitlProcess], workdir: Path, weather: Weather) -> tuple[float, float]:
+    """The autopilot alone: same mission, drift and wind, RTL_ALT_FINAL_M 0 (it lands). Returns
+    (true landing error, EKF error at touchdown)."""
+    params = {**weather.params(), "RTL_ALT_FINAL_M": 0}
+    rig = await Rig.start(sitl, workdir, params, vision_speedup=CRUISE_SPEEDUP, cruise_speedup=CRUISE_SPEEDUP,
+                          with_camera=False)
+    try:
+        await rig.start_mission()
+        await rig.until(lambda: rig.true_height() > 7.5, 120, "the climb through the teach height")
+        await rig.cruise_then_return(weather, 120)
+        await rig.until(lambda: not rig.gcs.armed, 180, "RTL landed and disarmed")
+        assert rig.gcs.mode == "AUTO"  # the RTL item lands inside AUTO
+        return rig.true_error(), rig.ekf_error()
+    finally:
+        await rig.close()
+
+
+@pytest.mark.timeout(900)
+async def test_precision_landing_beats_plain_rtl_with_drift_and_wind(sitl: Callable[..., SitlProcess],
+                                                                    tmp_path: Path) -> None:
+    t_wall = time.monotonic()
+    base_err, base_ekf = await plain_rtl_error(sitl, tmp_path / "plain", WEATHER)
+    t_base = time.monotonic() - t_wall
+
+    rig = await Rig.start(sitl, tmp_path / "pl", WEATHER.params(), vision_speedup=VISION_SPEEDUP,
+                          cruise_speedup=CRUISE_SPEEDUP)
+    try:
+        life = await rig.start_companion()
+        await fly_to_landing(rig, life, WEATHER)
+        drift_at_takeover = rig.ekf_error()
+        await rig.finish(life, 300)
+        await rig.until(lambda: not rig.gcs.armed, 30, "disarmed after touchdown")
+        err = rig.true_error()
+        ekf_err = rig.ekf_error()
+    finally:
+        await rig.close()
+    states = life.states
+    res = life.app.result
+    print(f"\nSITL (b) precision landing error {err:.3f} m (EKF off by {ekf_err:.2f} m at touchdown, "
+          f"{drift_at_takeover:.2f} m at takeover); plain RTL error {base_err:.3f} m (EKF off by {base_ekf:.2f} m); "
+          f"states {states}; fixes {res.fixes}, no-fix {res.nofixes}; wall {time.monotonic() - t_wall:.0f} s "
+          f"(plain RTL {t_base:.0f} s)")
+    assert landing_states(states) == NOMINAL, res.transitions
+    assert transition(life, "LANDED")["event"] == "TOUCHDOWN"
+    assert "FALLBACK" not in states
+    # the drift was on: the EKF put the vehicle metres from where it was
+    assert drift_at_takeover > 1.0 and base_ekf > 1.0
+    assert err < PRECISION_LIMIT_M
+    assert base_err > max(1.0, 3 * err)
+
+
+# ---------------------------------------------------------------------------------------------------- (c)
+@pytest.mark.timeout(600)
+async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[..., SitlProcess],
+                                                             tmp_path: Path) -> None:
+    t_wall = time.monotonic()
+    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
+    rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
+                          cruise_speedup=CRUISE_SPEEDUP)
+    try:
+        life = await rig.start_companion()
+        await fly_to_landing(rig, life, weather)
+        await descending_below(rig, life, 5.0, 120)
+        sent_before = life.vehicle.stats.setpoints_sent
+        t_pilot = time.monotonic()
+        await rig.gcs.set_mode("LOITER")  # the pilot takes over
+        await rig.until(lambda: life.state == "FALLBACK", 3, "FALLBACK after the pilot's mode change")
+        t_release = time.monotonic() - t_pilot
+        tr = transition(life, "FALLBACK")
+        assert tr["event"] == "PILOT_OVERRIDE" and "LOITER" in tr["detail"], tr
+        assert not life.vehicle.in_control
+        assert life.vehicle.control_lost_to is not None and life.vehicle.control_lost_to.value == "LOITER"
+        sent_at_release = life.vehicle.stats.setpoints_sent
+        assert sent_at_release > sent_before  # it was flying the vehicle until then
+        # the pilot keeps the vehicle: no mode change and no setpoint from the app for 10 s
+        t_hold = time.monotonic()
+        while time.monotonic() - t_hold < 10.0:
+            assert rig.gcs.mode == "LOITER", f"mode changed to {rig.gcs.mode} after the pilot chose LOITER"
+            assert rig.gcs.armed and rig.true_height() > 0.5
+            await asyncio.sleep(0.1)
+        assert life.vehicle.stats.setpoints_sent - sent_at_release <= 2  # at most what was in flight
+        assert life.state == "FALLBACK"
+        assert any("PL FALLBACK: pilot changed mode" in t for t in rig.gcs.texts), rig.gcs.texts[-10:]
+        await rig.land_and_disarm(120)
+        await rig.finish(life, 30)  # FALLBACK -> IDLE on disarm ends the run
+    finally:
+        await rig.close()
+    assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "FALLBACK", "IDLE"], \
+        life.app.result.transitions
+    print(f"\nSITL (c) pilot LOITER mid-descent: released in {t_release:.2f} s (wall, incl. the mode command's "
+          f"round trip), states {life.states}, wall {time.monotonic() - t_wall:.0f} s")
+
+
+# ---------------------------------------------------------------------------------------------------- (d)
+@pytest.mark.timeout(720)
+async def test_killed_companion_guided_timeout_then_restart_resumes(sitl: Callable[..., SitlProcess],
+                                                                   tmp_path: Path) -> None:
+    t_wall = time.monotonic()
+    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
+    rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
+                          cruise_speedup=CRUISE_SPEEDUP)
+    try:
+        first = await rig.start_companion()
+        await fly_to_landing(rig, first, weather)
+        await descending_below(rig, first, 4.5, 120)
+        h_kill = rig.true_height()
+        t_kill = rig.sim_time()
+        await rig.kill(first)
+        # ArduCopter flies the last setpoint until GUID_TIMEOUT, then stops and holds
+        still_moving_at = -1.0
+        while True:
+            gp = rig.gcs.latest["GLOBAL_POSITION_INT"]
+            speed = math.sqrt(gp.vx**2 + gp.vy**2 + gp.vz**2) / 100.0
+            dt = rig.sim_time() - t_kill
+            if speed > 0.25:
+                still_moving_at = dt
+            elif dt > GUID_TIMEOUT_S + 0.5:
+                break
+            assert dt < GUID_TIMEOUT_S + 4.0, f"still moving {dt:.1f} s after the companion died ({speed:.2f} m/s)"
+            await asyncio.sleep(0.02)
+        t_stopped = rig.sim_time() - t_kill
+        assert still_moving_at > GUID_TIMEOUT_S - 1.0, "stopped before GUID_TIMEOUT: not the timeout's work"
+        assert rig.gcs.mode == "GUIDED" and rig.gcs.armed
+        await rig.sim_sleep(2.0)
+        h_hold = rig.true_height()
+        gp = rig.gcs.latest["GLOBAL_POSITION_INT"]
+        assert math.sqrt(gp.vx**2 + gp.vy**2 + gp.vz**2) / 100.0 < 0.25  # hovering
+        assert 1.0 < h_hold < h_kill, (h_kill, h_hold)
+
+        second = await rig.start_companion()  # new process: new link, same store
+        await rig.finish(second, 300)
+        await rig.until(lambda: not rig.gcs.armed, 30, "disarmed after touchdown")
+        err = rig.true_error()
+    finally:
+        await rig.close()
+    assert first.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH"]
+    # the restart loaded the completed teach, saw RTL's mission item still current, and landed again
+    assert landing_states(second.states) == ["IDLE", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M",
+                                             "FINAL_DESCENT", "LANDED"], second.app.result.transitions
+    assert second.app.result.transitions[0]["event"] == "RESUMED"
+    assert err < PRECISION_LIMIT_M
+    print(f"\nSITL (d) companion killed at {h_kill:.2f} m: still moving {still_moving_at:.1f} s, stopped "
+          f"{t_stopped:.1f} s after (SITL time), holding at {h_hold:.2f} m; restarted: {second.states}, "
+          f"landing error {err:.3f} m; wall {time.monotonic() - t_wall:.0f} s")
