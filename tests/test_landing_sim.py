@@ -9,7 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from mqtt_broker import MOSQUITTO, Broker
 
+from companion.cli_replay import replay
+from companion.config import MqttConfig
+from companion.io.mqtt import GroundLink
 from companion.sim.harness import Fault, Scenario
 from companion.sim.trial import run_trial
 
@@ -23,15 +27,36 @@ def fly(tmp_path: Path, name: str, **kw: object) -> dict:
     return run_trial(sc, out_dir=tmp_path / name, report=False)
 
 
-def test_lands_on_takeoff_point_and_is_deterministic(tmp_path: Path) -> None:
+def test_lands_on_takeoff_point_deterministic_mqtt_independent_and_replayable(tmp_path: Path) -> None:
     a = fly(tmp_path, "a")
     assert a["states"] == NOMINAL
     assert a["success"]
     assert a["landing_error_m"] < 0.15
     assert a["baseline_error_m"] > 1.0
-    b = fly(tmp_path, "b")
-    assert abs(a["landing_error_m"] - b["landing_error_m"]) < 0.001
+    # the same flight again, this time with a ground link whose broker is killed mid-flight
+    b_kw: dict = {}
+    broker = None
+    if MOSQUITTO is not None:
+        broker = Broker(tmp_path / "broker").start()
+        link = GroundLink(MqttConfig(enabled=True, port=broker.port, vehicle_id="sim"))
+        seen: list[str] = []
+
+        def kill_in_descent(rec: dict) -> None:
+            if rec["state"] == "DESCEND_MATCH" and not seen:
+                seen.append("killed")
+                broker.kill()
+
+        b_kw = {"ground_link": link, "on_frame": kill_in_descent}
+    try:
+        b = run_trial(Scenario(seed=1, fly_out_m=20.0), out_dir=tmp_path / "b", report=False, **b_kw)
+    finally:
+        if broker is not None:
+            broker.kill()
+    assert abs(a["landing_error_m"] - b["landing_error_m"]) < 0.001  # deterministic, and MQTT never matters
     assert a["states"] == b["states"]
+    # the recorded flight replays to exactly the live fixes
+    r = replay(tmp_path / "a")
+    assert r["frames"] > 20 and r["reproduced"] == r["frames"]
 
 
 def test_gust_push_triggers_recovery_climb_and_still_lands(tmp_path: Path) -> None:
@@ -45,7 +70,7 @@ def test_gust_push_triggers_recovery_climb_and_still_lands(tmp_path: Path) -> No
 def test_pilot_mode_change_releases_control(tmp_path: Path) -> None:
     r = fly(tmp_path, "pilot", faults=[Fault("pilot_mode", state="DESCEND_MATCH", below_m=5.0, duration_s=0.1)])
     assert r["states"][-1] == "FALLBACK"
-    tr = [t for t in r["transitions"] if t["to"] == "FALLBACK"][0]
+    tr = next(t for t in r["transitions"] if t["to"] == "FALLBACK")
     assert tr["event"] == "PILOT_OVERRIDE"
     fault_t = float(r["faults"][0].split("@")[1])
     assert tr["t"] - fault_t <= 1.0 / 15 + 1e-6  # within one frame
@@ -54,7 +79,7 @@ def test_pilot_mode_change_releases_control(tmp_path: Path) -> None:
 
 def test_stale_camera_holds_then_falls_back_to_autopilot_land(tmp_path: Path) -> None:
     r = fly(tmp_path, "stale", faults=[Fault("camera_stall", state="DESCEND_MATCH", below_m=5.0, duration_s=30.0)])
-    tr = [t for t in r["transitions"] if t["to"] == "FALLBACK"][0]
+    tr = next(t for t in r["transitions"] if t["to"] == "FALLBACK")
     assert tr["event"] == "STALE_SENSOR" and "camera" in tr["detail"]
     assert r["modes"][-1] == "LAND"
     assert r["landing_error_m"] is not None  # the autopilot landed it

@@ -6,6 +6,7 @@ import asyncio
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,8 @@ from companion.vision.localizer import Localizer
 
 
 def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = None, realtime: bool = False,
-              report: bool = True, baseline: bool = True) -> dict[str, Any]:
+              report: bool = True, baseline: bool = True, ground_link: Any = None,
+              on_frame: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Fly one scenario; returns the landing error, the plain-RTL baseline error and the states visited."""
     cfg = cfg or Config()
     t_wall = time.perf_counter()
@@ -38,6 +40,8 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         rec["sim_t"] = v.t
         h.app_state = str(rec["state"])
         records.append(rec)
+        if on_frame is not None:
+            on_frame(rec)
 
     src: Any = RealtimeSim(h) if realtime else h
     kills = [f for f in sc.faults if f.kind in ("kill_app", "corrupt_store")]
@@ -46,7 +50,7 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
     def make_app() -> App:
         return App(cfg, vehicle=h.vehicle, frames=src, rangefinder=h, localizer=loc, store_path=store,
                    calibration_hash=calibration_hash(h.camera), clock=(lambda: h.vehicle.t), record_dir=out_dir,
-                   exit_when_done=True, frame_hook=hook, max_duration_s=sc.time_limit_s)
+                   exit_when_done=True, frame_hook=hook, max_duration_s=sc.time_limit_s, ground_link=ground_link)
 
     def watch_kill(rec: dict[str, Any]) -> None:
         hook(rec)
