@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("companion.cli_experiment", "run the thesis' chapter-4 experiments in simulation (tables, CSV, plots)"),
     "render": ("companion.sim.render_cli", "save what the downward camera sees at one pose"),
     "run": ("companion.cli_run", "run the companion service (real vehicle, camera and rangefinder)"),
+    "report": ("companion.cli_report", "redraw a flight's landing report from its records"),
     "replay": ("companion.cli_replay", "rerun the vision pipeline on recorded flights; failed-localisation rate"),
     "sim": ("companion.cli_sim", "fly a complete simulated precision landing (or --trials N of them)"),
 }

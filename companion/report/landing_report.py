@@ -23,13 +23,12 @@ def write_report(path: Path, records: list[dict[str, Any]], result: dict[str, An
     c = pts.mean(axis=0)
     half = max(2.0, float(np.abs(pts - c).max()) * 1.15)
     n0, n1, e0, e1 = c[0] - half, c[0] + half, c[1] - half, c[1] + half
-    ortho = getattr(world, "orthophoto", None)
-    if callable(ortho):
-        try:
-            img = ortho(n0, n1, e0, e1, 400)
-            ax.imshow(img, cmap="gray", extent=(e0, e1, n0, n1), origin="lower", vmin=0, vmax=255)
-        except Exception:  # a background is a nicety; the paths are the report
-            pass
+    sample = getattr(world, "sample_ground", None)
+    if callable(sample):  # the simulated ground under the paths, top-down
+        px = 300
+        nn, ee = np.meshgrid(np.linspace(n0, n1, px), np.linspace(e0, e1, px), indexing="ij")
+        img = np.asarray(sample(nn, ee, np.full(nn.shape, (n1 - n0) / px))).reshape(px, px)
+        ax.imshow(img, cmap="gray", extent=(e0, e1, n0, n1), origin="lower", vmin=0, vmax=255)
     if len(take):
         ax.plot(take[:, 1], take[:, 0], "-", color="black", lw=2, label="takeoff (teach)")
     if len(land):
