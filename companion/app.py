@@ -158,7 +158,7 @@ class App:
             (record_dir / "meta.json").write_text(json.dumps(meta, indent=2))
         self._frame_writer = FrameWriter(record_dir, cfg.record) if record_dir is not None else None
         self._attempt: dict[str, Any] = {}
-        self._last_summary = 0.0
+        self._startup_warning: str | None = None
         self._t0: float | None = None
 
     # ---- lifecycle ------------------------------------------------------------------------------------
@@ -280,7 +280,7 @@ class App:
 
     # ---- the control loop ---------------------------------------------------------------------------------
     async def _control_loop(self) -> None:
-        if getattr(self, "_startup_warning", None):
+        if self._startup_warning:
             await self._say(Severity.ERROR, self._startup_warning)
         period = 1.0 / self.cfg.camera.fps
         last_frame_t: float | None = None
@@ -338,6 +338,9 @@ class App:
         if st is not LandingState.ASCEND_RECORD:
             return
         if self.teach is None:
+            if self.store is not None:  # the teach of an earlier flight
+                self.store.close()
+                self.store, self.features = None, {}
             flight = f"{frame.t:.3f}"
             self.store = await asyncio.to_thread(KeyframeStore.create, self.store_path, self.calibration_hash, flight)
             self.teach = TeachSession(self.cfg, self.localizer, self.store)

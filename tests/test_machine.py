@@ -251,3 +251,10 @@ def test_restart_in_the_air_without_teach_never_teaches() -> None:
     out = m.step(inp(2.0, h=8.0, vehicle=vs(2.0, mode=FlightMode.RTL, h=8.0)))
     assert out.state is S.FALLBACK and out.transition is not None
     assert out.transition.event is Event.NO_TEACH_AT_HOME and out.transition.action is Action.RELEASE_FALLBACK
+
+
+def test_a_new_flight_drops_the_old_teach_and_teaches_again() -> None:
+    m = LandingMachine(CFG)
+    m.set_teach(teach())  # loaded from the store of an earlier flight
+    out = m.step(inp(1.0, h=0.2, vehicle=vs(1.0, in_air=False, h=0.2, mode=FlightMode.LOITER)))
+    assert out.state is S.ASCEND_RECORD and m.teach is None

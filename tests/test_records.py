@@ -34,12 +34,12 @@ def test_report_refuses_garbage(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 def test_replay_refuses_missing_or_foreign_records(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="meta.json"):
+    with pytest.raises(ValueError, match=r"meta\.json"):
         replay(tmp_path)
     (tmp_path / "meta.json").write_text(json.dumps({"camera": "fisheye", "calibration_hash": "x", "vision": {},
                                                     "store": "teach.sqlite"}))
     with pytest.raises(ValueError, match="no keyframe store"):
         replay(tmp_path)
     (tmp_path / "meta.json").write_text(json.dumps({"camera": "no-such-lens", "vision": {}}))
-    with pytest.raises(ValueError, match="meta.json"):
+    with pytest.raises(ValueError, match=r"meta\.json"):
         replay(tmp_path)

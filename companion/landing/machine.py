@@ -100,7 +100,8 @@ class Row:
 
 def _rows() -> tuple[Row, ...]:
     rows = [
-        Row(S.IDLE, Event.ARMED, "armed on the ground, no stored teach", S.ASCEND_RECORD, Action.NONE),
+        Row(S.IDLE, Event.ARMED, "armed on the ground (a stored teach of an earlier flight is dropped)",
+            S.ASCEND_RECORD, Action.NONE),
         Row(S.IDLE, Event.RESUMED, "armed and already in the air (stored teach loaded, or none)", S.PASSIVE,
             Action.NONE),
         Row(S.ASCEND_RECORD, Event.TEACH_DONE, "top keyframe taken or climb ended", S.PASSIVE, Action.NONE),
@@ -313,6 +314,8 @@ class LandingMachine:
             self.aligned_frames = 0
         if row.next is S.IDLE:
             self._reset_landing()
+        if row.next is S.ASCEND_RECORD:
+            self.teach = None
 
     # ---- perception -------------------------------------------------------------------------------
     def _fold_vision(self, inp: Inputs, out: Outputs) -> None:
@@ -414,9 +417,7 @@ class LandingMachine:
             return None, ""
         if v.in_air:  # a restart in flight: never teach from the air
             return Event.RESUMED, "no usable teach" if self.teach is None else f"{len(self.teach.keyframes)} keyframes"
-        if self.teach is None:
-            return Event.ARMED, ""
-        return None, ""
+        return Event.ARMED, ""  # armed on the ground: every flight teaches its own takeoff
 
     def _ascend(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
         v = inp.vehicle
