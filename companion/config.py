@@ -44,7 +44,7 @@ class VisionConfig(Section):
     orb_features: int = P(600, "ORB features requested per image", "count", ge=50, le=10000)
     orb_levels: int = P(3, "ORB pyramid levels", "count", ge=1, le=12)
     orb_scale_factor: float = P(1.3, "ORB pyramid scale step", "", ge=1.05, le=2.0)
-    orb_fast_threshold: int = P(12, "ORB FAST corner threshold", "grey levels", ge=1, le=100)
+    orb_fast_threshold: int = P(14, "ORB FAST corner threshold", "grey levels", ge=1, le=100)
     orb_patch_px: int = P(31, "ORB descriptor patch size and border margin", "px", ge=9, le=63)
     ratio_test: float = P(0.85, "Lowe ratio: best/second-best Hamming distance must be below this", "", gt=0.0, le=1.0)
     max_hamming: int = P(64, "largest Hamming distance accepted for a match", "bits", ge=1, le=256)

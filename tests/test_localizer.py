@@ -75,6 +75,10 @@ CASES = [
 ]
 
 
+#: A pair with a wide overlap (hundreds of matches) for the tests that manipulate matches.
+EASY = ((0.5, 0.5, 4.0, 0.1, -0.05, 0.7), (1.4, -0.2, 4.1, -0.08, 0.1, 0.9))
+
+
 def _bound_ok(err: float, h: float) -> bool:
     return err <= 0.03 * h
 
@@ -118,7 +122,7 @@ def test_covariance_is_of_the_size_of_the_error(loc: Localizer, renderers: dict[
 
 
 def test_seventy_percent_outliers_stay_within_bounds(loc: Localizer, renderers: dict[str, Renderer]) -> None:
-    kf, cur = (0.5, 0.5, 4.0, 0.1, -0.05, 0.7), (1.4, -0.2, 4.1, -0.08, 0.1, 0.9)
+    kf, cur = EASY
     feats, frame, att = _pair(loc, renderers["grass"], kf, cur)
     live = loc.prepare(frame, att, cur[2])
     assert isinstance(live, LiveFeatures)
@@ -151,7 +155,7 @@ def test_a_different_place_gives_no_fix(loc: Localizer, renderers: dict[str, Ren
 
 @pytest.fixture(scope="module")
 def sample(loc: Localizer, renderers: dict[str, Renderer]) -> tuple[GroundFeatures, Frame, Attitude, float]:
-    kf, cur = CASES[1]
+    kf, cur = EASY
     feats, frame, att = _pair(loc, renderers["gravel"], kf, cur, seq=9)
     return feats, frame, att, cur[2]
 
@@ -231,6 +235,7 @@ def test_two_equally_supported_motions_are_ambiguous(loc: Localizer, sample: tup
     live = loc.prepare(frame, att, h)
     assert isinstance(live, LiveFeatures)
     m = loc.match(live.ground, live.descriptors, feats, h)
+    assert len(m) >= 60
     src, dst = live.ground[m.query], feats.ground[m.train].copy()
     half = np.arange(len(dst)) % 2 == 0
     dst[half] += np.array([0.0, 1.2])  # half the matches say "1.2 m further right"
