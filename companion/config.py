@@ -77,7 +77,7 @@ class TeachConfig(Section):
     top_m: float = P(7.5, "highest keyframe height", "m", gt=0.5, le=100.0)
     min_height_m: float = P(0.25, "lowest height the camera focuses at; the ground anchor is taken here or on the ground", "m", ge=0.0, le=5.0)
     max_body_rate_dps: float = P(60.0, "frames taken above this body rate are skipped (motion blur)", "deg/s", gt=0.0, le=1000.0)
-    max_tilt_deg: float = P(15.0, "frames taken above this tilt are skipped", "deg", gt=0.0, le=60.0)
+    max_tilt_deg: float = P(25.0, "frames taken above this tilt are skipped", "deg", gt=0.0, le=60.0)
     fov_shift_fraction: float = P(0.2, "extra keyframe when the view moved sideways by this fraction of its footprint", "", gt=0.0, le=2.0)
     learnability_min: float = P(0.35, "home learnability score below which the GCS is warned", "", ge=0.0, le=1.0)
     store_dir: str = P("/var/lib/companion/teach", "folder of the keyframe store", "path")

@@ -41,6 +41,14 @@ def test_policy_takes_anchor_levels_and_gates() -> None:
     assert tilted.skipped_tilt == 1
 
 
+def test_policy_never_leaves_a_hole_in_the_ladder() -> None:
+    p = KeyframePolicy(TeachConfig())
+    taken = [h for h in np.arange(0.2, 3.0, 0.01)
+             if p.consider(float(h), math.radians(35), 0.0, 0.0, 0.0, 0.0).take]  # gusty: always tilted
+    assert p.forced > 0
+    assert max(np.diff(taken)) <= 2.0 * 0.25 + 0.02
+
+
 def test_policy_adds_keyframes_on_sideways_motion() -> None:
     p = KeyframePolicy(TeachConfig(), half_fov_deg=60.0)
     assert p.consider(0.25, 0, 0, 0, 0.0, 0.0).take

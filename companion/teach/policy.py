@@ -34,7 +34,9 @@ class KeyframePolicy:
     The first usable frame at or above min_height_m anchors the takeoff point. After that a keyframe
     is due when the height passes the next scheduled level, or when the view has slid sideways by
     fov_shift_fraction of its footprint since the last keyframe. Frames at high body rate (blur) or
-    large tilt are skipped; a level that could not be taken within half a step is given up.
+    large tilt are skipped — but never at the price of a hole in the ladder: once the climb has gone
+    two steps past the last keyframe, the next frame is taken whatever its rate or tilt (counted in
+    `forced`), because a blurred keyframe matches better than one several scale steps away.
     """
 
     def __init__(self, cfg: TeachConfig, half_fov_deg: float = 60.0) -> None:
@@ -43,10 +45,11 @@ class KeyframePolicy:
         self.next_level = 0
         self.tan_half_fov = math.tan(math.radians(half_fov_deg))
         self.last_ne: tuple[float, float] | None = None
-        self.last_h = 0.0
+        self.last_h = cfg.min_height_m
         self.count = 0
         self.skipped_blur = 0
         self.skipped_tilt = 0
+        self.forced = 0
 
     @property
     def done(self) -> bool:
@@ -57,8 +60,11 @@ class KeyframePolicy:
         c = self.cfg
         if not all(math.isfinite(x) for x in (height_m, roll, pitch, body_rate_rad_s, north, east)):
             return Decision(False, "non-finite input")
-        while self.next_level < len(self.levels) and height_m > self.levels[self.next_level] + 0.5 * self._step():
-            self.next_level += 1  # passed a level without a usable frame
+        gap = self.next_level < len(self.levels) and height_m > self.last_h + 2.0 * self._step()
+        due = self.count == 0 or (self.next_level < len(self.levels) and height_m >= self.levels[self.next_level])
+        if due and gap and height_m >= c.min_height_m:
+            self.forced += 1
+            return self._take(height_m, north, east, "forced: the ladder would have a hole")
         if math.degrees(body_rate_rad_s) > c.max_body_rate_dps:
             self.skipped_blur += 1
             return Decision(False, "body rate")
