@@ -100,8 +100,10 @@ def drive(row: Row) -> tuple[LandingMachine, list]:
         if e is Event.RECOVERY_EXHAUSTED:
             m.recovery_attempts = CFG.safety.recovery_max_attempts
         h = 1.0 if row.state is S.HOLD_1M else 5.0
-        for i in range(CFG.safety.recovery_frames):
+        for i in range(40):  # N frames without consensus and no fix for recently_lost_s
             outs.append(m.step(inp(t + 0.07 * i, h=h, vision=nofix(t + 0.07 * i))))
+            if outs[-1].transition is not None:
+                break
     elif e is Event.RECOVERY_EXHAUSTED:
         outs.append(m.step(inp(t, h=CFG.safety.recovery_ceiling_m + 0.1)))
     elif e is Event.ALIGNED:
@@ -234,9 +236,10 @@ def test_recovery_attempts_are_bounded() -> None:
     m = machine_in(S.DESCEND_MATCH)
     t = 100.1
     for _ in range(CFG.safety.recovery_max_attempts + 1):
-        for _ in range(CFG.safety.recovery_frames):
+        for _ in range(40):
             t += 0.07
-            m.step(inp(t, vision=nofix(t)))
+            if m.step(inp(t, vision=nofix(t))).transition is not None:
+                break
         if m.state is S.RECOVERY_CLIMB:
             t += 0.07
             m.step(inp(t, vision=fix(t)))
@@ -258,3 +261,13 @@ def test_a_new_flight_drops_the_old_teach_and_teaches_again() -> None:
     m.set_teach(teach())  # loaded from the store of an earlier flight
     out = m.step(inp(1.0, h=0.2, vehicle=vs(1.0, in_air=False, h=0.2, mode=FlightMode.LOITER)))
     assert out.state is S.ASCEND_RECORD and m.teach is None
+
+
+def test_brief_dropouts_with_a_fresh_estimate_do_not_climb() -> None:
+    m = machine_in(S.HOLD_1M)
+    t = 100.0
+    for i in range(60):  # 6 bad frames, 1 good one, repeatedly: hard ground, estimate stays fresh
+        t += 0.07
+        v = fix(t, kf=3, h=1.0) if i % 7 == 6 else nofix(t, kf=3)
+        out = m.step(inp(t, h=1.0, vision=v))
+        assert out.state is not S.RECOVERY_CLIMB

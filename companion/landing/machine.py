@@ -480,7 +480,11 @@ class LandingMachine:
         return self.fresh_fix
 
     def _lost(self) -> tuple[Event | None, str]:
-        if self.bad_frames >= self.cfg.safety.recovery_frames:
+        """View lost: N frames in a row without consensus AND no accepted fix for recently_lost_s.
+        Brief dropouts on hard ground while the estimate is fresh do not make the vehicle climb."""
+        sf = self.cfg.safety
+        fresh = self.bias.judgement(self._now, sf.recently_lost_s, sf.fix_timeout_s) is Judgement.FOUND
+        if self.bad_frames >= sf.recovery_frames and not fresh:
             if self.recovery_attempts < self.cfg.safety.recovery_max_attempts:
                 return Event.CONSENSUS_LOST, f"{self.bad_frames} frames"
             return Event.RECOVERY_EXHAUSTED, f"{self.recovery_attempts} attempts used"
