@@ -27,10 +27,15 @@ DOC_HEIGHTS = (0.5, 2.0, 10.0)
 
 
 def bench(frames: int, world_name: str, lens: str, effects: bool) -> dict[str, float]:
+    """Render `frames` random poses (0.5–10 m, roll/pitch ±8°, any yaw) after 5 warm-up frames."""
     cv2.setNumThreads(1)
+    t0, c0 = time.perf_counter(), time.process_time()
     world = World.from_file(world_name) if world_name != "default" else World.default()
+    world_s, world_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     cam = load_camera(lens)
+    t0, c0 = time.perf_counter(), time.process_time()
     ren = Renderer(cam, world, SensorEffects() if effects else SensorEffects.none(), seed=1)
+    setup_s, setup_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     rng = np.random.default_rng(0)
     times = []
     cpu = []
@@ -45,9 +50,11 @@ def bench(frames: int, world_name: str, lens: str, effects: bool) -> dict[str, f
             times.append((time.perf_counter() - t0) * 1000.0)
             cpu.append((time.process_time() - c0) * 1000.0)
     a = np.array(times)
-    # cpu_median_ms: process CPU time, less sensitive than wall time to other jobs on a busy machine
+    # cpu_*: process CPU time, less sensitive than wall time to other jobs on a busy machine
     return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "frames": frames,
-            "cpu_median_ms": float(np.median(cpu)), "width": cam.width, "height": cam.height}
+            "cpu_median_ms": float(np.median(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)),
+            "world_s": world_s, "world_cpu_s": world_cpu_s, "setup_s": setup_s, "setup_cpu_s": setup_cpu_s,
+            "width": cam.width, "height": cam.height}
 
 
 def docs(out: Path) -> None:
@@ -99,7 +106,10 @@ def main() -> None:
         return
     r = bench(max(50, args.frames), args.world, args.lens, not args.no_effects)
     print(f"render {r['width']}x{r['height']} {args.lens}, 1 thread, {r['frames']} frames: "
-          f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms (CPU time median {r['cpu_median_ms']:.1f} ms)")
+          f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms "
+          f"(CPU time: median {r['cpu_median_ms']:.1f} ms, p95 {r['cpu_p95_ms']:.1f} ms)")
+    print(f"setup: world {r['world_s']:.2f} s (CPU {r['world_cpu_s']:.2f} s), "
+          f"renderer {r['setup_s']:.2f} s (CPU {r['setup_cpu_s']:.2f} s)")
     if args.json:
         print(json.dumps(r))
 

@@ -153,6 +153,81 @@ def test_box_objects_and_height(fisheye, default_world) -> None:
         w.move_object("nothing", 0, 0, 0)
 
 
+def _pixel_rays(cam, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rays of pixels and their angular size (largest singular value of d(ray)/d(pixel))."""
+    rays, _ = cam.unproject(px)
+    ju = cam.unproject(px + np.array([1.0, 0.0]))[0] - rays
+    jv = cam.unproject(px + np.array([0.0, 1.0]))[0] - rays
+    a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
+    return rays, np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
+
+
+def test_ground_pipeline_matches_per_point_sampling(fisheye) -> None:
+    # the packed float32 pipeline against the world's own float64 sampler at the rays' ground points
+    w = World.default()
+    w.remove_object("van")
+    r = Renderer(fisheye, w, SensorEffects.none())
+    rng = np.random.default_rng(7)
+    vv, uu = np.nonzero(fisheye.valid_mask())
+    for pos, roll, pitch, yaw in (([0.3, -0.2, -0.5], 0.05, -0.1, 0.4), ([12.0, 40.0, -3.0], -0.2, 0.15, 2.5),
+                                  ([-150.0, 75.0, -11.0], 0.1, 0.3, -1.2)):
+        img = r.render(pos, roll, pitch, yaw)
+        pick = rng.choice(vv.size, 4000, replace=False)
+        px = np.stack([uu[pick], vv[pick]], 1).astype(np.float64)
+        rays, alpha = _pixel_rays(fisheye, px)
+        d = rays @ r_world_cam(roll, pitch, yaw).T
+        ok = d[:, 2] > 0.2  # ground well below the horizon
+        h = -pos[2]
+        t = h / d[ok, 2]
+        ground = np.asarray(pos[:2]) + d[ok, :2] * t[:, None]
+        want = w.sample_ground(ground[:, 0], ground[:, 1], alpha[ok] * h / d[ok, 2] ** 2).astype(int)
+        got = img[vv[pick][ok], uu[pick][ok]].astype(int)
+        close = np.abs(got - want) <= 1  # rounding; a level boundary a hair away may flip a pixel
+        assert close.mean() > 0.995, (pos, close.mean())
+
+
+def test_box_is_painted_where_rays_hit_it(fisheye) -> None:
+    # low beside the van, which reaches past the edge of the field of view: every lens pixel whose ray
+    # meets the box (exact float64 slab test) shows it, and no other pixel does
+    w = World.default()
+    van = w.boxes["van"]
+    r = Renderer(fisheye, w, SensorEffects.none())
+    pos = np.array([van.north - 3.5, van.east + 2.5, -1.2])
+    with_van = r.render(pos, 0.05, -0.03, 0.8)
+    w.move_object("van", van.north + 500.0, van.east, 0.0)
+    try:
+        without = r.render(pos, 0.05, -0.03, 0.8)
+    finally:
+        w.move_object("van", van.north, van.east, math.radians(van.yaw_deg))
+    mask = fisheye.valid_mask()
+    vv, uu = np.nonzero(mask)
+    rays, _ = fisheye.unproject(np.stack([uu, vv], 1).astype(np.float64))
+    c, s = math.cos(math.radians(van.yaw_deg)), math.sin(math.radians(van.yaw_deg))
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    d = rays @ (rot @ r_world_cam(0.05, -0.03, 0.8)).T
+    o = rot @ (pos - [van.north, van.east, 0.0])
+    lo = np.array([-van.length_m / 2, -van.width_m / 2, -van.height_m])
+    hi = np.array([van.length_m / 2, van.width_m / 2, 0.0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - o) / d, (hi - o) / d
+    t_near, t_far = np.minimum(t1, t2).max(1), np.maximum(t1, t2).min(1)
+    hits = (t_near <= t_far) & (t_near > 0)
+    changed = with_van[vv, uu] != without[vv, uu]
+    rim = cv2.erode(mask.astype(np.uint8), np.ones((21, 21), np.uint8))[vv, uu] == 0
+    assert hits.sum() > 20000 and (hits & rim).sum() > 200  # the van is large and is cut by the lens edge
+    assert (hits & ~changed).sum() < 0.01 * hits.sum()  # a van texel may equal the ground behind it
+    assert (changed & ~hits).sum() < 0.002 * hits.sum()  # at most its outline, a pixel wide
+
+
+def test_renderers_sharing_precomputation_render_alike(fisheye, default_world) -> None:
+    a = Renderer(fisheye, default_world, SensorEffects(), seed=5)
+    b = a.with_effects(SensorEffects.none())
+    c = Renderer(fisheye, default_world, SensorEffects.none(), seed=5)
+    pose = ([0.2, 0.1, -2.5], 0.04, -0.02, 1.1)
+    assert np.array_equal(b.render(*pose), c.render(*pose))
+    assert not np.array_equal(a.render(*pose), c.render(*pose))
+
+
 @pytest.mark.slow
 def test_patches_change_height_and_image(fisheye) -> None:
     w = World.from_file(ROOT / "config" / "worlds" / "patio.toml")

@@ -26,6 +26,9 @@ from companion.sim.world import World
 from companion.types import FlightMode, Frame, Range
 from companion.vision.camera import CameraModel, load_camera
 
+#: fault kinds handled by SimHarness._scene_faults (they change the world or the airframe's attitude)
+SCENE_FAULTS = frozenset({"move_box", "wobble"})
+
 
 @dataclass
 class Fault:
@@ -66,10 +69,20 @@ class Scenario:
     rtl_alt_final_m: float = 8.0
     effects: bool = True
     faults: list[Fault] = field(default_factory=list)
+    exposure_s: float | None = None  # camera exposure (motion blur from body rates); None: the renderer's default
     time_limit_s: float = 400.0
 
     def rng(self) -> np.random.Generator:
         return np.random.default_rng(self.seed)
+
+
+def sensor_effects(sc: Scenario) -> SensorEffects | None:
+    """The camera effects of a scenario (None: the renderer's defaults)."""
+    if not sc.effects:
+        return SensorEffects.none()
+    if sc.exposure_s is not None:
+        return SensorEffects(motion_blur_exposure_s=sc.exposure_s)
+    return None
 
 
 def build_world(sc: Scenario) -> World:
@@ -113,7 +126,7 @@ class SimHarness:
         r = sc.rng()
         self.world = world or build_world(sc)
         self.camera = camera or load_camera(sc.lens)
-        self.renderer = Renderer(self.camera, self.world, None if sc.effects else SensorEffects.none(), seed=sc.seed)
+        self.renderer = Renderer(self.camera, self.world, sensor_effects(sc), seed=sc.seed)
         wind_from = sc.wind_from_deg if sc.wind_from_deg is not None else float(r.uniform(0, 360))
         offset = sc.offset_m if sc.offset_m is not None else float(r.uniform(1.0, 3.0))
         self.fly_out = sc.fly_out_m if sc.fly_out_m is not None else float(r.uniform(20.0, 50.0))
@@ -150,10 +163,10 @@ class SimHarness:
         if v.armed and v.mission_index < 0 and v.arm_t is not None and v.t >= v.arm_t + 1.0:
             v.start_mission(self.mission())
 
-    def _active_faults(self) -> list[Fault]:
+    def _active_faults(self, faults: list[Fault] | None = None) -> list[Fault]:
         out = []
         h = self.vehicle.height_above_ground()
-        for f in self.sc.faults:
+        for f in self.sc.faults if faults is None else faults:
             if f.t is not None and not (f.t <= self.vehicle.t < f.t + f.duration_s):
                 continue
             if f.state is not None:
@@ -171,7 +184,7 @@ class SimHarness:
         kinds = set()
         for f in self._active_faults():
             kinds.add(f.kind)
-            tag = f"{f.kind}@{self.vehicle.t:.1f}"
+            tag = f"{f.kind}@{self.vehicle.t:.3f}"
             if f.kind == "pilot_mode" and self.vehicle.mode is FlightMode.GUIDED:
                 self.vehicle.set_mode(FlightMode.LOITER)
                 self.fault_log.append(tag)
@@ -192,7 +205,10 @@ class SimHarness:
         (a few-hertz wobble moves a multirotor by about a centimetre).
         """
         v = self.vehicle
-        for f in self._active_faults():
+        scene = [f for f in self.sc.faults if f.kind in SCENE_FAULTS]
+        if not scene:
+            return
+        for f in self._active_faults(scene):
             if f.kind == "move_box" and id(f) not in self._moved:
                 self._moved.add(id(f))
                 self.world.move_object(f.name, f.north, f.east)

@@ -1,18 +1,20 @@
 """Renderer: the 8-bit monochrome image the downward camera sees, for a pose in a `World`.
 
-Per camera, once: every lens pixel's unit ray, its angular size and its vignetting are computed and
-the lens pixels are packed (outside the lens circle skipped) in 16×16-tile order, so that neighbouring
-packed pixels look at neighbouring ground (cache-friendly texture reads) and each tile has a small
-bounding cone of rays.
+Per camera, once (cached per calibration): every lens pixel's unit ray and angular size. The pixels
+are packed tile by tile (16×16 tiles that touch the lens circle; the rest of the square is skipped),
+so that neighbouring packed pixels look at neighbouring ground (cache-friendly texture reads) and each
+tile has a small cone holding its rays. Rays are kept in the chart p = (x/z, y/z) of the camera frame:
+any linear form of a ray divided by z is then affine in p (one `cv2.addWeighted`), and ratios of two
+forms, which is all a plane intersection needs, do not depend on that per-pixel scale.
 
-Per frame, in chunks of packed rows that stay in the CPU cache: the rays (pre-divided by the square
-root of their angular size) are rotated into the world (`cv2.transform`), intersected with the ground
-plane, wrapped into each layer's period, given a pyramid level from their ground footprint (straight
-from the float exponent of the footprint, no logarithm; the level's scale 2^-L is applied by
-subtracting L from the exponent of the coordinate) and sampled with one `cv2.remap` per layer over its
-mip atlas. Boxes and ground patches are ray-cast only in the tiles whose ray cone can meet them.
-Sensor effects (vignetting, exposure and gain, Gaussian plus shot noise, motion blur from body rates)
-are seeded: the same seed and the same sequence of calls give the same images.
+Per frame, chunk by chunk (32 packed rows, whose temporaries stay in the CPU cache), with OpenCV
+array operations in float32: every ray is intersected with the ground plane, each layer's texture
+coordinate is wrapped into the layer's period, the pyramid level comes from the float exponent of
+the pixel's ground footprint (no logarithm; its scale 2^-L is applied exactly by subtracting L from
+the exponent bits of the coordinate), and one `cv2.remap` per layer samples its mip atlas bilinearly.
+Boxes are ray-cast face by face, and patches slab by slab, only in the tiles whose ray cone can meet
+them. Sensor effects (vignetting, exposure and gain, Gaussian plus shot noise, motion blur from body
+rates) are seeded: the same seed and the same sequence of calls give the same images.
 
 Pose: `position_ned` is the camera centre in NED (height h above flat ground is down = −h); roll,
 pitch, yaw are the body's ZYX Euler angles in radians; the camera is mounted per R_BODY_CAM.
@@ -42,7 +44,7 @@ SKY_GREY = 232  #: grey level of rays that never meet the ground (bright, nearly
 _COLS = 1024  #: width of the packed per-pixel arrays
 _TILE = 16  #: lens pixels are packed tile by tile (tiles of _TILE × _TILE pixels)
 _CHUNK_ROWS = 32  #: packed rows per pipeline chunk (its temporaries stay in the L2 cache)
-_EPS_DZ = 1e-5
+_EPS_DZ = 1e-5  #: rays whose downward component is at most this never meet the ground (sky)
 _BANK_PAD = 1 << 16  #: range of the random offset into the noise bank
 
 
@@ -91,13 +93,14 @@ class Renderer:
         pre = _precompute(camera)
         self._pre = pre
         self.mask: NDArray[np.bool_] = pre["mask"]
-        self._n, self._rows = pre["n"], pre["rows"]
+        self._rows = pre["rows"]
         self._vig: U8 | None = None
         self._vig_strength = -1.0
-        # seeded noise bank (standard normal, 1/16 grey level units), read at a random offset per frame
+        # seeded noise bank (standard normal, 1/16 grey level units), read at a random offset per frame;
+        # kept as its positive and negative parts so that adding it is two saturating 8-bit operations
         rng = np.random.default_rng([self.seed, 0x5EED])
-        bank = rng.standard_normal(self._rows * _COLS + _BANK_PAD) * 16.0
-        self._bank = np.clip(np.rint(bank), -32000, 32000).astype(np.int16)
+        bank = np.clip(np.rint(rng.standard_normal(self._rows * _COLS + _BANK_PAD) * 16.0), -255, 255)
+        self._bank = (np.maximum(bank, 0).astype(np.uint8), np.maximum(-bank, 0).astype(np.uint8))
 
     # ------------------------------------------------------------------------------ public
     def render(self, position_ned: ArrayLike, roll: float, pitch: float, yaw: float,
@@ -118,8 +121,10 @@ class Renderer:
         self._draw_objects(packed, R, pos)
         e = self.effects
         if e.motion_blur_exposure_s > 0 and any(r != 0 for r in body_rates):
-            img = self._motion_blur(self._unpack(packed), body_rates, e.motion_blur_exposure_s)
-            packed = np.ascontiguousarray(img.reshape(-1)[self._pre["flat"]].reshape(self._rows, _COLS))
+            flow = self._blur_flow(body_rates, e.motion_blur_exposure_s)
+            if flow is not None:
+                cv2.bitwise_and(packed, self._pre["valid"], dst=packed)  # blur black, not ground, in at the rim
+                packed = self._motion_blur(self._unpack(packed), flow)
         self._effects(packed, exposure, t, rng)
         return self._unpack(packed)
 
@@ -141,12 +146,25 @@ class Renderer:
 
     # ------------------------------------------------------------------------------ ground
     def _buffers(self) -> dict[str, Any]:
+        """This renderer's work buffers and, per chunk, the views the pipeline works on."""
         if not hasattr(self, "_buf"):
             c = (min(_CHUNK_ROWS, self._rows), _COLS)
             buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("dz", "u", "q", "fl", "x", "y")}
             buf.update({k: np.empty(c, np.uint8) for k in ("eb", "site", "det")})
             buf["ls"] = np.empty(c, np.int32)
+            buf["sig"] = np.empty(c, np.uint8)
+            buf["part"] = np.empty(c, np.uint8)
             buf["out"] = np.empty((self._rows, _COLS), np.uint8)
+            pre = self._pre
+            chunks = []  # per chunk: views of the per-camera planes, the output and the work buffers
+            for r0 in range(0, self._rows, _CHUNK_ROWS):
+                r1 = min(r0 + _CHUNK_ROWS, self._rows)
+                m = r1 - r0
+                xy = tuple((buf[k][:m], buf[k][:m].view(np.int32)) for k in ("x", "y"))
+                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], pre["z"][r0:r1],
+                               buf["out"][r0:r1], *(buf[k][:m] for k in ("dz", "u", "q", "fl", "eb", "ls")), xy,
+                               buf["site"][:m], buf["det"][:m]))
+            buf["chunks"] = chunks
             self._buf = buf
         return self._buf
 
@@ -184,90 +202,180 @@ class Renderer:
         k = h / self.world.site_gsd * 2.0**self.lod_bias
         tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
         sky_chunks = pre["chunk_theta_max"] + tilt >= math.acos(_EPS_DZ) - 1e-3
-        px_all, py_all, beta_all = pre["px"], pre["py"], pre["beta"]
         out = b["out"]
-        for ci, r0 in enumerate(range(0, self._rows, _CHUNK_ROWS)):
-            r1 = min(r0 + _CHUNK_ROWS, self._rows)
-            m = r1 - r0
-            px, py = px_all[r0:r1], py_all[r0:r1]
-            wz, u, q, fl = b["dz"][:m], b["u"][:m], b["q"][:m], b["fl"][:m]
-            eb, ls = b["eb"][:m], b["ls"][:m]
+        for ci, (px, py, beta, z, oc, wz, u, q, fl, eb, ls, xy, site, det) in enumerate(b["chunks"]):
             # u = z / dz; footprint in site texels = alpha · h / dz² / g = k · u² · alpha / z²
             cv2.addWeighted(px, c[0], py, c[1], c[2], dst=wz)
             cv2.divide(1.0, wz, dst=u)
             cv2.multiply(u, u, dst=q, scale=k)
-            cv2.multiply(q, beta_all[r0:r1], dst=q)
+            cv2.multiply(q, beta, dst=q)
             # biased float exponent of the footprint: its bits / 2^23, rounded down
             cv2.convertScaleAbs(q.view(np.int32), dst=eb, alpha=2.0**-23, beta=-0.5)
-            for (atlas, lut, axes), dst in zip(layers, (b["site"], b["det"]), strict=True):
+            for (atlas, lut, axes), dst in zip(layers, (site, det), strict=True):
                 cv2.LUT(eb, lut, dst=ls)  # L << 23 per pixel
-                for (a, period, c1, c0), xy in zip(axes, (b["x"], b["y"]), strict=True):
-                    X = xy[:m]
+                for (a, period, c1, c0), (X, Xi) in zip(axes, xy, strict=True):
                     cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
                     cv2.multiply(q, u, dst=q)
                     np.floor(q, out=fl)
                     cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (never 0)
-                    cv2.subtract(X.view(np.int32), ls, dst=X.view(np.int32))  # × 2^-L, exactly
+                    cv2.subtract(Xi, ls, dst=Xi)  # × 2^-L, exactly
                     cv2.add(X, c0, dst=X)
-                cv2.remap(atlas.atlas, b["x"][:m], b["y"][:m], cv2.INTER_LINEAR, dst=dst[:m],
-                          borderMode=cv2.BORDER_REPLICATE)
-            oc = out[r0:r1]
-            cv2.multiply(b["site"][:m], b["det"][:m], dst=oc, scale=1.0 / 128.0)
+                cv2.remap(atlas.atlas, xy[0][0], xy[1][0], cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+            cv2.multiply(site, det, dst=oc, scale=1.0 / 128.0)
             if sky_chunks[ci]:  # some ray of this chunk may miss the ground
-                cv2.multiply(wz, pre["z"][r0:r1], dst=q)
+                cv2.multiply(wz, z, dst=q)
                 np.copyto(oc, np.uint8(SKY_GREY), where=q <= _EPS_DZ)
         return out
 
     def _unpack(self, packed: U8) -> U8:
-        return np.asarray(cv2.remap(packed, self._pre["unpack"], None, cv2.INTER_NEAREST,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.uint8)
+        """The camera image from the packed tiles (pixels of no tile are black)."""
+        H, W = self.camera.height, self.camera.width
+        T = _TILE
+        img = np.zeros((H, W), np.uint8)
+        flat = packed.reshape(-1)
+        for ty, tx0, tx1, p0 in self._pre["tile_rows"]:
+            nt = tx1 - tx0 + 1
+            blocks = flat[p0:p0 + nt * T * T].reshape(nt, T, T).transpose(1, 0, 2)  # (row, tile, column)
+            v0, u0 = ty * T, tx0 * T
+            hh = min(T, H - v0)
+            full = min(nt, (W - u0) // T)  # tiles inside the image
+            img[v0:v0 + hh, u0:u0 + full * T].reshape(hh, full, T)[...] = blocks[:hh, :full]
+            if full < nt:  # the last tile crosses the right border
+                ww = W - (u0 + full * T)
+                img[v0:v0 + hh, u0 + full * T:W] = blocks[:hh, full, :ww]
+        return img
 
     # ------------------------------------------------------------------------------ objects
     def _candidates(self, o: Box | Patch, R: F64, pos: F64) -> I64:
-        """Packed indices of the pixels of every tile whose ray cone can meet the object's volume: the
-        tile's axis ray must hit the volume grown by (farthest corner distance) · sin(cone half-angle)."""
+        """Tiles whose ray cone can meet the object's volume: the cone's axis ray must hit the volume
+        grown by (farthest corner distance) · sin(cone half-angle). Blocks of 4×4 tiles are tested
+        first, then the tiles of the blocks that pass."""
         pre = self._pre
         rot, o_l, lo, hi = _object_frame(o, pos)
         far = np.maximum(np.abs(lo - o_l), np.abs(hi - o_l))  # per axis, to the farther face
         dmax = math.sqrt(float((far * far).sum()))  # farthest corner
-        d = pre["tile_axis"] @ (rot @ R).T  # tile axes in object axes
-        grow = (dmax * pre["tile_sin"] + 1e-3)[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
-            t1 = (lo - grow - o_l) * inv
-            t2 = (hi + grow - o_l) * inv
-        t_near = np.minimum(t1, t2).max(1)
-        t_far = np.maximum(t1, t2).min(1)
-        sel = np.flatnonzero((t_near <= t_far) & (t_far > 0))
-        if sel.size == 0:
+        M = (rot @ R).T
+
+        def meets(axes: F64, sins: F64) -> NDArray[np.bool_]:
+            d = axes @ M  # cone axes in object axes
+            d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+            grow = (dmax * sins + 1e-3)[:, None]
+            t1 = (lo - grow - o_l) / d
+            t2 = (hi + grow - o_l) / d
+            t_near = np.minimum(t1, t2).max(1)
+            t_far = np.maximum(t1, t2).min(1)
+            ok: NDArray[np.bool_] = (t_near <= t_far) & (t_far > 0)
+            return ok
+
+        blocks = np.flatnonzero(meets(pre["block_axis"], pre["block_sin"]))
+        if blocks.size == 0:
             return np.zeros(0, np.int64)
-        starts, lens = pre["tile_start"][sel], pre["tile_len"][sel]
+        starts, lens = pre["block_start"][blocks], pre["block_len"][blocks]
         offs = np.cumsum(lens) - lens
-        idx: I64 = np.arange(int(lens.sum()), dtype=np.int64) + np.repeat(starts - offs, lens)
-        return idx
+        cand = pre["block_tiles"][np.arange(int(lens.sum())) + np.repeat(starts - offs, lens)]
+        sel: I64 = cand[meets(pre["tile_axis"][cand], pre["tile_sin"][cand])]
+        return sel
 
     def _draw_objects(self, packed: U8, R: F64, pos: F64) -> None:
+        """Paint boxes and patches over the ground, farthest first."""
         w = self.world
         objs: list[Box | Patch] = [*w.patches.values(), *w.boxes.values()]
         if not objs:
             return
         objs.sort(key=lambda o: -math.hypot(o.north - pos[0], o.east - pos[1]))  # far first
         flat = packed.reshape(-1)
+        tt = _TILE * _TILE
         for o in objs:
-            idx = self._candidates(o, R, pos)
-            if idx.size == 0:
+            tiles = self._candidates(o, R, pos)
+            if tiles.size == 0:
                 continue
-            hit, vals = self._cast(o, pos, R, idx)
+            if isinstance(o, Box):
+                self._cast_box(o, pos, R, tiles, packed)
+                continue
+            idx = (tiles[:, None] * tt + np.arange(tt)).ravel()
+            hit, vals = self._cast_patch(o, pos, R, idx)
             if hit.size:
                 flat[idx[hit]] = vals
 
-    def _cast(self, o: Box | Patch, pos: F64, R: F64, idx: I64) -> tuple[I64, U8]:
-        """Ray-cast one object (float32 slabs); returns the hit subset (indices into idx) and grey values."""
+    def _cast_box(self, o: Box, pos: F64, R: F64, tiles: I64, packed: U8) -> None:
+        """Ray-cast a box in the candidate tiles and paint the pixels that see it (in place).
+
+        Per face that faces the camera (at most three; they never overlap in the image), the ray's
+        coordinates on the face plane are ratios D_j / D_a of the ray's object-axis components, each of
+        them affine in the chart p = (x/z, y/z) (one `cv2.addWeighted`); a pixel sees the face if both lie
+        on the face and the hit is in front of the camera. The face texture is sampled like the ground
+        (level from the float exponent of the footprint, one `cv2.remap`)."""
+        pre, w = self._pre, self.world
+        tt = _TILE * _TILE
+        rot, o_l, lo, hi = _object_frame(o, pos)
+        M = rot @ R  # camera ray -> object-axis direction
+        px, py, z, alpha = (pre[k].reshape(-1, tt)[tiles] for k in ("px", "py", "z", "alpha"))
+        D = []
+        for a in range(3):
+            Da = np.empty_like(px)
+            cv2.addWeighted(px, float(M[a, 0]), py, float(M[a, 1]), float(M[a, 2]), dst=Da)
+            D.append(Da)
+        atlas = w.box_texture(o)
+        gsd = o.gsd_m_per_px
+        lut = atlas.scale_lut(0)
+        normals = np.zeros((6, 3))
+        for a in range(3):
+            normals[2 * a, a], normals[2 * a + 1, a] = -1.0, 1.0
+        shades = w.light.shade(normals @ rot)
+        gain = o.brightness * atlas_gain(atlas.mean)
+        cur = packed.reshape(-1, tt)[tiles]
+        inv, zd, fp = np.empty_like(px), np.empty_like(px), np.empty_like(px)
+        q, fl, X, Y = np.empty_like(px), np.empty_like(px), np.empty_like(px), np.empty_like(px)
+        xs = {j: np.empty_like(px) for j in range(3)}
+        zero = np.zeros_like(px)
+        eb = np.empty(px.shape, np.uint8)
+        ls = np.empty(px.shape, np.int32)
+        for a in range(3):
+            for side, bnd in ((0, lo[a]), (1, hi[a])):
+                sgn = 1.0 if side else -1.0  # outward normal sgn·e_a
+                if sgn * (o_l[a] - bnd) <= 0:
+                    continue  # the camera is behind this face's plane: not seen
+                cv2.divide(float(bnd - o_l[a]), D[a], dst=inv)  # (b − o_a) / D_a = distance · z
+                cv2.multiply(D[a], z, dst=zd)  # direction along the normal axis (signed cos of incidence)
+                ok = np.asarray(cv2.compare(zd, zero, cv2.CMP_LT if sgn > 0 else cv2.CMP_GT))  # hit in front
+                others = [j for j in range(3) if j != a]
+                for j in others:
+                    cv2.multiply(D[j], inv, dst=xs[j])  # face coordinate − camera coordinate
+                    cv2.bitwise_and(ok, cv2.inRange(xs[j], float(lo[j] - o_l[j]), float(hi[j] - o_l[j])), dst=ok)
+                if not cv2.countNonZero(ok):
+                    continue
+                # footprint / gsd = distance · alpha / max(cos, 0.05) / gsd, distance = inv / z
+                np.abs(zd, out=zd)
+                cv2.max(zd, 0.05, dst=zd)
+                cv2.divide(inv, z, dst=fp)
+                cv2.multiply(fp, alpha, dst=fp, scale=2.0**self.lod_bias / gsd)
+                cv2.divide(fp, zd, dst=fp)
+                cv2.convertScaleAbs(fp.view(np.int32), dst=eb, alpha=2.0**-23, beta=-0.5)
+                cv2.LUT(eb, lut, dst=ls)
+                # face coordinates in metres: top (along, across), sides (along or across, height)
+                ju, jv = (0, 1) if a == 2 else ((1, 2) if a == 0 else (0, 2))
+                for j, extra, period, c1, c0, out in ((ju, 0.0, atlas.px, atlas.cx1, atlas.cx0, X),
+                                                     (jv, 0.0 if a == 2 else 7.3 * a, atlas.py, atlas.cy1,
+                                                      atlas.cy0, Y)):
+                    scale = 1.0 / (gsd * period)
+                    cv2.addWeighted(xs[j], scale, xs[j], 0.0, (o_l[j] + extra) * scale, dst=q)
+                    np.floor(q, out=fl)
+                    cv2.addWeighted(q, float(period), fl, -float(period), c1, dst=out)
+                    cv2.subtract(out.view(np.int32), ls, dst=out.view(np.int32))
+                    cv2.add(out, c0, dst=out)
+                base = cv2.remap(atlas.atlas, X, Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                vals = cv2.convertScaleAbs(base, alpha=gain * float(shades[2 * a + side]))
+                cv2.copyTo(vals, ok, cur)
+        packed.reshape(-1, tt)[tiles] = cur
+
+    def _cast_patch(self, o: Patch, pos: F64, R: F64, idx: I64) -> tuple[I64, U8]:
+        """Ray-cast a raised or sunken ground patch (float32 slabs) at packed pixels `idx`; returns the
+        hit subset (indices into idx) and their grey values (ground texture on top, floor and walls)."""
         w = self.world
         rot, o_l64, lo64, hi64 = _object_frame(o, pos)
         d_l = (rot @ R).astype(np.float32) @ np.take(self._pre["rays_t"], idx, axis=1)  # (3, N), object axes
         o_l, lo, hi = o_l64.astype(np.float32), lo64.astype(np.float32), hi64.astype(np.float32)
-        sunken = isinstance(o, Patch) and o.height_m < 0
+        sunken = o.height_m < 0
         tmin, tmax = [], []
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             for k in range(3):
@@ -295,31 +403,19 @@ class Renderer:
             return sel, np.zeros(0, np.uint8)
         ds = d_l[:, sel]
         d_ax = np.choose(axis, ds)
-        face = axis * 2 + (d_ax > 0)  # normal -sign(d)·e_axis (outward for a box, inward for a pit)
-        p_l = o_l[:, None] + ds * t_hit
+        face = axis * 2 + (d_ax > 0)  # normal -sign(d)·e_axis (outward when raised, inward for a pit)
         fp = t_hit * self._pre["alpha32"][idx[sel]] / np.maximum(np.abs(d_ax), np.float32(0.05))
         normals = np.zeros((6, 3))
         for k in range(3):
             normals[2 * k, k], normals[2 * k + 1, k] = 1.0, -1.0
         shade = w.light.shade(normals @ rot)[face]  # per face, back in world axes
-        if isinstance(o, Box):
-            # face coordinates in metres: top (along, across), sides (along or across, height)
-            u = np.where(axis == 2, p_l[0], np.where(axis == 0, p_l[1], p_l[0]))
-            v = np.where(axis == 2, p_l[1], p_l[2] + np.float32(7.3) * axis)
-            atlas = w.box_texture(o)
-            gsd = o.gsd_m_per_px
-            fx, fy = u / np.float32(gsd * atlas.px), v / np.float32(gsd * atlas.py)
-            level = np.floor(np.log2(np.maximum(fp / np.float32(gsd), 1e-9)) + self.lod_bias).astype(np.int64)
-            base = atlas.sample(fx - np.floor(fx), fy - np.floor(fy), level).astype(np.float64)
-            base *= o.brightness * atlas_gain(atlas.mean)
-        else:
-            # ground texture continues on the top / floor; walls get it along the wall and the depth
-            p_w = pos[:, None] + (rot.T @ ds.astype(np.float64)) * t_hit.astype(np.float64)
-            vn, ve = p_w[0], p_w[1]
-            wall = axis != 2
-            vn = np.where(wall, vn + 0.9 * p_w[2], vn)
-            ve = np.where(wall, ve - 0.9 * p_w[2], ve)
-            base = w.sample_ground(vn, ve, fp, self.lod_bias).astype(np.float64)
+        # ground texture continues on the top / floor; walls get it along the wall and the depth
+        p_w = pos[:, None] + (rot.T @ ds.astype(np.float64)) * t_hit.astype(np.float64)
+        vn, ve = p_w[0], p_w[1]
+        wall = axis != 2
+        vn = np.where(wall, vn + 0.9 * p_w[2], vn)
+        ve = np.where(wall, ve - 0.9 * p_w[2], ve)
+        base = w.sample_ground(vn, ve, fp, self.lod_bias).astype(np.float64)
         vals = np.clip(np.rint(base * shade), 0, 255).astype(np.uint8)
         return sel, vals
 
@@ -334,7 +430,7 @@ class Renderer:
         return self._vig
 
     def _effects(self, packed: U8, exposure: float, t: float, rng: np.random.Generator) -> None:
-        """Gain, vignetting and noise, in place on the packed lens pixels."""
+        """Gain, vignetting and noise, in place on the packed lens pixels; then black outside the lens."""
         e = self.effects
         gain = exposure * e.gain
         if e.exposure_jitter > 0:
@@ -342,24 +438,46 @@ class Renderer:
         if e.illumination_drift > 0:
             phase = (self.seed % 1000) * 0.618
             gain *= 1.0 + e.illumination_drift * math.sin(2 * math.pi * t / e.illumination_period_s + phase)
-        if e.vignetting > 0:
-            cv2.multiply(packed, self._vignette(e.vignetting), dst=packed, scale=gain / 255.0)
-        elif gain != 1.0:
-            cv2.convertScaleAbs(packed, dst=packed, alpha=gain)
-        if e.noise_sigma > 0 or e.shot_noise > 0:
+        noisy = e.noise_sigma > 0 or e.shot_noise > 0
+        if noisy:
             # per-pixel sigma (in 1/8 grey levels) from the signal, times the noise bank at a random offset
+            sig_lut = self._sigma_lut(e)
+            o = int(rng.integers(0, _BANK_PAD + 1))
+            pos, neg = (bk[o:o + self._rows * _COLS].reshape(self._rows, _COLS) for bk in self._bank)
+            if rng.random() < 0.5:
+                pos, neg = neg, pos
+        vig = self._vignette(e.vignetting) if e.vignetting > 0 else None
+        valid = self._pre["valid"]
+        b = self._buffers()
+        for r0 in range(0, self._rows, _CHUNK_ROWS):  # in chunks: the temporaries stay in the cache
+            r1 = min(r0 + _CHUNK_ROWS, self._rows)
+            pc = packed[r0:r1]
+            if vig is not None:
+                cv2.multiply(pc, vig[r0:r1], dst=pc, scale=gain / 255.0)
+            elif gain != 1.0:
+                cv2.convertScaleAbs(pc, dst=pc, alpha=gain)
+            if noisy:
+                sig, part = b["sig"][:r1 - r0], b["part"][:r1 - r0]
+                cv2.LUT(pc, sig_lut, dst=sig)
+                cv2.multiply(pos[r0:r1], sig, dst=part, scale=1.0 / 128.0)
+                cv2.multiply(neg[r0:r1], sig, dst=sig, scale=1.0 / 128.0)
+                cv2.add(pc, part, dst=pc)  # a pixel gets either a positive or a negative part
+                cv2.subtract(pc, sig, dst=pc)
+            cv2.bitwise_and(pc, valid[r0:r1], dst=pc)
+
+    def _sigma_lut(self, e: SensorEffects) -> U8:
+        """Noise sigma per grey level, in 1/8 grey levels (for `cv2.LUT`)."""
+        key = (e.gain, e.noise_sigma, e.shot_noise)
+        if getattr(self, "_sig_key", None) != key:
             levels = np.arange(256, dtype=np.float64)
             sig = np.sqrt((e.gain * e.noise_sigma) ** 2 + e.gain * e.shot_noise * levels) * 8.0
-            sigma = cv2.LUT(packed, np.clip(np.rint(sig), 0, 255).astype(np.uint8).reshape(1, 256))
-            size = self._rows * _COLS
-            o = int(rng.integers(0, _BANK_PAD + 1))
-            noise = self._bank[o:o + size].reshape(self._rows, _COLS)
-            sign = -1.0 if rng.random() < 0.5 else 1.0
-            n = cv2.multiply(noise, sigma, scale=sign / 128.0, dtype=cv2.CV_16S)
-            cv2.add(packed, n, dst=packed, dtype=cv2.CV_8U)
+            self._sig = np.clip(np.rint(sig), 0, 255).astype(np.uint8).reshape(1, 256)
+            self._sig_key = key
+        return self._sig
 
-    def _unit_flows(self) -> tuple[F32, F32, F32]:
-        """Image motion (px per rad) of every pixel for a unit rotation about each camera axis."""
+    def _unit_flows(self) -> tuple[F32, F32, F32, F32]:
+        """Image motion (px per rad) of every packed pixel for a unit rotation about each camera axis,
+        and the packed pixels' own image coordinates (all (rows, cols, 2))."""
         if "flows" not in self._pre:
             cam = self.camera
             H, W = cam.height, cam.width
@@ -368,6 +486,8 @@ class Renderer:
             gh, gw = vv.shape
             px = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
             rays, ok = cam.unproject(px)
+            v_p, u_p = np.divmod(self._pre["flat"], W)
+            at = np.stack([u_p, v_p], axis=1).astype(np.float32).reshape(self._rows, _COLS, 2)
             eps = 1e-3
             flows = []
             for axis in range(3):
@@ -376,57 +496,83 @@ class Renderer:
                 # camera rotating by w: scene rays in the camera frame rotate by -w
                 uv, ok2 = cam.project(rays - np.cross(wv, rays))
                 f = np.where((ok & ok2)[:, None], (uv - px) / eps, 0.0).astype(np.float32).reshape(gh, gw, 2)
-                mx = (np.arange(W, dtype=np.float32) / step)[None, :].repeat(H, 0)
-                my = (np.arange(H, dtype=np.float32) / step)[:, None].repeat(W, 1)
-                flows.append(np.asarray(cv2.remap(f, mx, my, cv2.INTER_LINEAR), np.float32))
-            self._pre["flows"] = (flows[0], flows[1], flows[2])
-        flows_t: tuple[F32, F32, F32] = self._pre["flows"]
+                flows.append(np.asarray(cv2.remap(f, at / np.float32(step), None, cv2.INTER_LINEAR), np.float32))
+            self._pre["flows"] = (flows[0], flows[1], flows[2], at)
+        flows_t: tuple[F32, F32, F32, F32] = self._pre["flows"]
         return flows_t
 
-    def _motion_blur(self, img: U8, rates_frd: tuple[float, float, float], exposure_s: float) -> U8:
-        w_cam = R_BODY_CAM.T @ np.asarray(rates_frd, np.float64)
-        fx, fy, fz = self._unit_flows()
-        flow = (fx * w_cam[0] + fy * w_cam[1] + fz * w_cam[2]).astype(np.float32) * exposure_s
+    def _blur_flow(self, rates_frd: tuple[float, float, float], exposure_s: float) -> F32 | None:
+        """Per packed pixel, the image motion (px) during the exposure; None if it stays under 0.5 px."""
+        w_cam = R_BODY_CAM.T @ np.asarray(rates_frd, np.float64) * exposure_s
+        fx, fy, fz, _ = self._unit_flows()
+        flow = np.empty_like(fx)
+        cv2.addWeighted(fx, float(w_cam[0]), fy, float(w_cam[1]), 0.0, dst=flow)
+        cv2.scaleAdd(fz, float(w_cam[2]), flow, dst=flow)
+        lo, hi, _, _ = cv2.minMaxLoc(flow.reshape(self._rows, -1))
+        return flow if max(-lo, hi) >= 0.5 else None
+
+    def _motion_blur(self, img: U8, flow: F32) -> U8:
+        """Packed pixels of `img` averaged along their motion (`taps` samples over the exposure)."""
         length = float(np.abs(flow).max())
-        if length < 0.5:
-            return img
         taps = int(min(9, max(2, math.ceil(length))))
-        H, W = img.shape
-        if "grid" not in self._pre:
-            vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
-            self._pre["grid"] = np.stack([uu, vv], axis=2)
-        base = self._pre["grid"]
-        acc = np.zeros((H, W), np.float32)
+        base = self._unit_flows()[3]
+        acc = np.zeros(flow.shape[:2], np.float32)
         mp = np.empty_like(base)
         for s in np.linspace(-0.5, 0.5, taps):
             cv2.scaleAdd(flow, float(s), base, dst=mp)
             cv2.accumulate(cv2.remap(img, mp, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), acc)
-        return np.clip(np.rint(acc / taps), 0, 255).astype(np.uint8)
+        return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / taps), np.uint8)
 
 
 _PRECOMPUTED: dict[str, dict[str, Any]] = {}
 
 
 def _precompute(camera: CameraModel) -> dict[str, Any]:
-    """Per-camera arrays (rays, pixel footprints, packing, tile cones); computed once per calibration."""
+    """Per-camera arrays (rays, pixel footprints, packing, tile cones); computed once per calibration.
+
+    Packing: every 16×16 tile that holds a lens pixel (and, per row of tiles, every tile between the
+    first and the last such tile) is stored whole, tile after tile, row-major inside the tile; a tile's
+    pixels outside the lens or the image borrow a lens pixel's ray and are blacked out at the end."""
     key = f"{calibration_hash(camera)}:{camera.width}x{camera.height}"
     if key in _PRECOMPUTED:
         return _PRECOMPUTED[key]
     H, W = camera.height, camera.width
     mask = camera.valid_mask()
-    vv, uu = np.nonzero(mask)
-    n = vv.size
-    if n == 0:
+    if not mask.any():
         raise ValueError(f"camera {camera.name!r} has no valid pixels")
     T = _TILE
-    order = np.lexsort((uu, vv, uu // T, vv // T))  # tile by tile, row-major inside a tile
-    vv, uu = vv[order], uu[order]
-    flat = vv.astype(np.int64) * W + uu
-    rows = -(-n // _COLS)
-    pad = rows * _COLS - n
-    flat_pad = np.concatenate([flat, np.full(pad, flat[-1])])
-    v_pad, u_pad = np.divmod(flat_pad, W)
-    px = np.stack([u_pad, v_pad], axis=1).astype(np.float64)
+    nty, ntx = -(-H // T), -(-W // T)
+    mpad = np.zeros((nty * T, ntx * T), bool)
+    mpad[:H, :W] = mask
+    used = np.asarray(mpad.reshape(nty, T, ntx, T).any(axis=(1, 3)), bool)
+    tile_rows: list[tuple[int, int, int, int]] = []  # (tile row, first tile column, last one, first index)
+    tiles: list[tuple[int, int]] = []
+    for ty in range(nty):
+        cols = np.flatnonzero(used[ty])
+        if cols.size:
+            tile_rows.append((ty, int(cols[0]), int(cols[-1]), len(tiles) * T * T))
+            tiles += [(ty, tx) for tx in range(int(cols[0]), int(cols[-1]) + 1)]
+    n_tiles = len(tiles)
+    per_row = _COLS // (T * T)
+    n_all = -(-n_tiles // per_row) * per_row  # whole packed rows; the extra tiles repeat the last one
+    tl = np.array(tiles + [tiles[-1]] * (n_all - n_tiles))
+    iy, ix = np.divmod(np.arange(T * T), T)
+    v = tl[:, 0:1] * T + iy  # (tiles, 256) pixel rows and columns
+    u = tl[:, 1:2] * T + ix
+    valid = mpad[v, u]
+    # pixels outside the lens borrow the first lens pixel of their tile (or of the image)
+    vv0, uu0 = np.nonzero(mask)
+    first = np.argmax(valid, axis=1)
+    has = valid.any(axis=1)
+    sub_v = np.where(has, v[np.arange(n_all), first], vv0[0])
+    sub_u = np.where(has, u[np.arange(n_all), first], uu0[0])
+    v = np.where(valid, v, sub_v[:, None]).ravel()
+    u = np.where(valid, u, sub_u[:, None]).ravel()
+    valid = valid.ravel()
+    n = v.size
+    rows = n // _COLS
+    flat = v.astype(np.int64) * W + u
+    px = np.stack([u, v], axis=1).astype(np.float64)
     rays, _ = camera.unproject(px)
     # angular size of a pixel: largest singular value of d(ray)/d(pixel) (forward differences)
     ru, _ = camera.unproject(px + np.array([1.0, 0.0]))
@@ -435,36 +581,41 @@ def _precompute(camera: CameraModel) -> dict[str, Any]:
     a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
     lam = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
     alpha = np.sqrt(lam)
-    index = np.full(H * W, -1, np.int64)
-    index[flat] = np.arange(n)
-    ux = np.where(index >= 0, index % _COLS, -1).astype(np.int16)
-    uy = np.where(index >= 0, index // _COLS, -1).astype(np.int16)
     theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
-    # tiles: contiguous runs of the packed order, with a cone (axis, half-angle) holding their rays
-    tid = (vv // T) * (-(-W // T)) + uu // T
-    starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
-    lens = np.diff(np.r_[starts, n])
-    axis = np.add.reduceat(rays[:n], starts, axis=0)
+    # tile cones (axis, half-angle) holding the rays of each tile
+    rt = rays.reshape(n_all, T * T, 3)
+    axis = rt.sum(1)
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    cosd = (rays[:n] * np.repeat(axis, lens, axis=0)).sum(1)
-    half = np.arccos(np.clip(np.minimum.reduceat(cosd, starts), -1.0, 1.0)) + 1e-4
+    half = np.arccos(np.clip((rt * axis[:, None, :]).sum(2).min(1), -1.0, 1.0)) + 1e-4
+    # blocks of 4×4 tiles, with cones holding their tiles' cones
+    bid = (tl[:, 0] // 4) * (-(-ntx // 4)) + tl[:, 1] // 4
+    block_tiles = np.argsort(bid, kind="stable")
+    b_sorted = bid[block_tiles]
+    b_start = np.flatnonzero(np.r_[True, b_sorted[1:] != b_sorted[:-1]])
+    b_len = np.diff(np.r_[b_start, n_all])
+    b_axis = np.add.reduceat(axis[block_tiles], b_start, axis=0)
+    b_axis /= np.linalg.norm(b_axis, axis=1, keepdims=True)
+    spread = np.arccos(np.clip((axis[block_tiles] * np.repeat(b_axis, b_len, axis=0)).sum(1), -1.0, 1.0))
+    b_half = np.maximum.reduceat(spread + half[block_tiles], b_start) + 1e-4
     # chart p = (x/z, y/z) (|z| kept >= 1e-6: a direction change of at most 1e-6 rad)
     z = np.where(np.abs(rays[:, 2]) < 1e-6, np.where(rays[:, 2] < 0, -1e-6, 1e-6), rays[:, 2])
     chunk_theta = theta.reshape(rows, _COLS)
-    n_chunks = -(-rows // _CHUNK_ROWS)
-    chunk_theta_max = np.array([chunk_theta[i * _CHUNK_ROWS:(i + 1) * _CHUNK_ROWS].max() for i in range(n_chunks)])
+    chunk_theta_max = np.array([chunk_theta[i:i + _CHUNK_ROWS].max() for i in range(0, rows, _CHUNK_ROWS)])
+
+    def plane(x: NDArray[Any], dtype: Any = np.float32) -> NDArray[Any]:
+        return np.ascontiguousarray(x.astype(dtype).reshape(rows, _COLS))
+
     pre: dict[str, Any] = {
-        "mask": mask, "n": n, "rows": rows, "flat": flat_pad,
-        "px": (rays[:, 0] / z).astype(np.float32).reshape(rows, _COLS),
-        "py": (rays[:, 1] / z).astype(np.float32).reshape(rows, _COLS),
-        "z": z.astype(np.float32).reshape(rows, _COLS),
-        "beta": (alpha / (z * z)).astype(np.float32).reshape(rows, _COLS),
+        "mask": mask, "rows": rows, "flat": flat, "valid": plane(valid * 255, np.uint8),
+        "px": plane(rays[:, 0] / z), "py": plane(rays[:, 1] / z), "z": plane(z), "beta": plane(alpha / (z * z)),
+        "alpha": plane(alpha),
         "chunk_theta_max": chunk_theta_max,
         "rays_t": np.ascontiguousarray(rays.T, np.float32), "alpha32": alpha.astype(np.float32),
-        "unpack": np.ascontiguousarray(np.stack([ux, uy], axis=1).reshape(H, W, 2)),
-        "theta": theta, "theta_max": float(theta[:n].max()),
-        "tile_start": starts.astype(np.int64), "tile_len": lens.astype(np.int64),
+        "tile_rows": tile_rows,
+        "theta": theta.astype(np.float32), "theta_max": float(theta[valid].max()),
         "tile_axis": axis, "tile_sin": np.sin(np.minimum(half, 0.5 * math.pi)),
+        "block_tiles": block_tiles, "block_start": b_start, "block_len": b_len,
+        "block_axis": b_axis, "block_sin": np.sin(np.minimum(b_half, 0.5 * math.pi)),
     }
     if len(_PRECOMPUTED) > 4:
         _PRECOMPUTED.pop(next(iter(_PRECOMPUTED)))

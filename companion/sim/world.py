@@ -105,20 +105,7 @@ class MipAtlas:
         self.cy1 = 0.5 - 2.5 * h
         self.cy0 = self.y0 + 2.5 * h - 0.5
         self.mean = float(canvas.mean())
-        self._luts: dict[int, tuple[F32, F32, F32, F32]] = {}
         self._scale_luts: dict[int, NDArray[np.int32]] = {}
-
-    def lut(self, shift: int = 0) -> tuple[F32, F32, F32, F32]:
-        """Per-level tables indexed by the biased float exponent e of the footprint in site texels:
-        level = clip(e − 127 + shift, 0, max_level); atlas X = f_x·A_x[e] + B_x[e], Y = f_y·A_y[e] + B_y[e]."""
-        key = shift
-        if key not in self._luts:
-            e = np.arange(256)
-            level = np.clip(e - 127 + shift, 0, self.max_level)
-            s = np.exp2(-level.astype(np.float64))
-            tabs = (self.px * s, self.cx1 * s + self.cx0, self.py * s, self.cy1 * s + self.cy0)
-            self._luts[key] = tuple(t.astype(np.float32).reshape(1, 256) for t in tabs)  # type: ignore[assignment]
-        return self._luts[key]
 
     def scale_lut(self, shift: int = 0) -> NDArray[np.int32]:
         """Per-level table indexed by the biased float exponent e of the footprint in site texels:
@@ -132,24 +119,27 @@ class MipAtlas:
     def _row(self, level: int) -> int:
         return round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level))
 
-    def coords(self, fx: F64, fy: F64, level: NDArray[np.integer[Any]]) -> tuple[F32, F32]:
+    def coords(self, fx: NDArray[np.floating[Any]], fy: NDArray[np.floating[Any]],
+               level: NDArray[np.integer[Any]]) -> tuple[F32, F32]:
         """Atlas coordinates of wrapped period fractions (fx, fy) ∈ [0, 1) at integer levels."""
-        s = np.exp2(-np.clip(level, 0, self.max_level).astype(np.float64))
+        s = np.exp2(-np.arange(self.max_level + 1, dtype=np.float64))[np.clip(level, 0, self.max_level)]
         x = s * (fx * self.px + self.cx1) + self.cx0
         y = s * (fy * self.py + self.cy1) + self.cy0
         return x.astype(np.float32), y.astype(np.float32)
 
-    def sample(self, fx: F64, fy: F64, level: NDArray[np.integer[Any]]) -> U8:
+    def sample(self, fx: NDArray[np.floating[Any]], fy: NDArray[np.floating[Any]],
+               level: NDArray[np.integer[Any]]) -> U8:
         """Bilinear samples at wrapped fractions and levels (for small pixel subsets)."""
-        if fx.size == 0:
+        n = fx.size
+        if n == 0:
             return np.zeros(0, np.uint8)
         x, y = self.coords(fx, fy, level)
-        n = x.size
         cols = 1024
         rows = -(-n // cols)
-        mx = np.zeros(rows * cols, np.float32)
-        my = np.zeros(rows * cols, np.float32)
+        mx = np.empty(rows * cols, np.float32)
+        my = np.empty(rows * cols, np.float32)
         mx[:n], my[:n] = x, y
+        mx[n:], my[n:] = self.cx0, self.cy0
         out = cv2.remap(self.atlas, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
         return np.asarray(out, np.uint8).ravel()[:n]
