@@ -73,7 +73,7 @@ def test_pilot_mode_change_releases_control(tmp_path: Path) -> None:
     tr = next(t for t in r["transitions"] if t["to"] == "FALLBACK")
     assert tr["event"] == "PILOT_OVERRIDE"
     fault_t = float(r["faults"][0].split("@")[1])
-    assert tr["t"] - fault_t <= 1.0 / 15 + 1e-6  # within one frame
+    assert tr["t"] - fault_t <= 1.0 / 15 + 1e-3  # within one frame (fault time logged to the ms)
     assert r["modes"][-1] == "LOITER"  # the pilot's mode stays; the app never switches it back
 
 
