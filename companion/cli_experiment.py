@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import shutil
 import sys
 import time
@@ -58,28 +59,43 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     counts = {n: args.trials or _module(n).DEFAULT_TRIALS for n in names}
     t0 = time.monotonic()
+    trials = args.trials
     try:
-        results = _load(names, out) if args.analyse_only else _fly(names, counts, out, args)
+        info = _run_info(out)
+        if args.analyse_only:
+            results = _load(names, out)
+            counts = {n: int(info.get(n, {}).get("count", counts[n])) for n in names}
+            flags = {info.get(n, {}).get("trials") for n in names}
+            if args.trials is None and len(flags) == 1:
+                trials = flags.pop()
+            wall = float(info.get(names[0], {}).get("wall_s", math.nan))
+        else:
+            results = _fly(names, counts, out, args)
+            wall = time.monotonic() - t0
+            info.update({n: {"count": counts[n], "trials": args.trials, "wall_s": round(wall, 1)} for n in names})
+            (out / "run.json").write_text(json.dumps(info, indent=1), encoding="utf-8")
     except (CompanionError, ValueError, OSError) as e:
         print(f"experiment: {e}", file=sys.stderr)
         return 1
-    wall = time.monotonic() - t0
     reports: dict[str, Report] = {}
     for n in names:
         rep = _module(n).analyse(results[n], out / n)
-        rep.command = _command(n, args.trials)
+        rep.command = _command(n, trials)
         write_report(rep, out / n)
         reports[n] = rep
         print(f"\n## {rep.title}\n\n{markdown_table(rep.columns, rep.rows)}\n")
         for note in rep.notes:
             print(note)
         print(f"(tables, CSV and plots in {out / n})")
-    flights = sum(len(v) for v in results.values())
+    flights = sum(len(v) for n, v in results.items() if not (n == "lens" and "environments" in results))
+    resees = sum("lens" in r for r in results.get("environments", results.get("lens", [])))
     if args.name == "all":
         from companion.experiments.results_doc import write_results_doc
 
-        doc = write_results_doc(reports, Path(args.docs), counts, flights, wall, args.trials, out,
-                                analysed_only=args.analyse_only)
+        defaults = {n: _module(n).DEFAULT_TRIALS for n in names}
+        doc = write_results_doc(reports, Path(args.docs), counts, flights, wall, trials, out,
+                                analysed_only=args.analyse_only, resees=resees,
+                                default_flights=_flights(names, defaults))
         print(f"\nwrote {doc}")
     if args.json:
         payload: dict[str, Any] = reports[names[0]].to_json() if len(names) == 1 else \
@@ -120,6 +136,23 @@ def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Nam
         rs.sort(key=lambda r: (str(r.get("group")), int(r.get("index", 0))))
         save_results(rs, out / n / "trials.json")
     return results
+
+
+def _flights(names: list[str], counts: dict[str, int]) -> tuple[int, int]:
+    """Flights, and lens re-seeings of environment flights, that `names` at `counts` take."""
+    both = "lens" in names and "environments" in names
+    flights = sum(_module(n).GROUPS * counts[n] for n in names if not (both and n == "lens"))
+    resees = _module("lens").GROUPS * min(counts["lens"], counts["environments"]) if both else 0
+    return flights, resees
+
+
+def _run_info(out: Path) -> dict[str, Any]:
+    """Per experiment, the trial count and --trials flag of the run that saved its results (empty if unknown)."""
+    try:
+        info = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return info if isinstance(info, dict) else {}
 
 
 def _load(names: list[str], out: Path) -> dict[str, list[dict[str, Any]]]:

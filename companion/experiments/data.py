@@ -91,13 +91,15 @@ def van_centre(gap_m: float, bearing: float) -> tuple[float, float]:
     return d * math.cos(bearing), d * math.sin(bearing)
 
 
-def lawn_world(seed: int, boxes: list[dict[str, Any]] | None = None,
-               patches: list[dict[str, Any]] | None = None) -> str:
-    """World file text: the shipped park lawn (packaged assets only) plus boxes and ground patches."""
+def lawn_world(seed: int, boxes: list[dict[str, Any]] | None = None, patches: list[dict[str, Any]] | None = None,
+               surface: str = "textures/grass_lawn_gazebo-cloverleaf.jpg", surface_gsd: float = 0.0025,
+               site_contrast: float = 1.0) -> str:
+    """World file text: the shipped park site photo and lawn (packaged assets only; another packaged
+    surface may replace the lawn) plus boxes and ground patches."""
     lines = [f"seed = {seed}", "",
              "[site]", 'image = "textures/site_park_brighton_DJI_0027_2000.jpg"', "gsd_m_per_px = 0.0342",
-             "origin_px = [1200, 660]", "contrast = 1.0", "",
-             "[surface]", 'image = "textures/grass_lawn_gazebo-cloverleaf.jpg"', "gsd_m_per_px = 0.0025",
+             "origin_px = [1200, 660]", f"contrast = {site_contrast!r}", "",
+             "[surface]", f'image = "{surface}"', f"gsd_m_per_px = {surface_gsd!r}",
              "contrast = 1.0", "patch_m = 0.8", ""]
     for b in boxes or []:
         lines.append("[[box]]")

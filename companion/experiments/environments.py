@@ -24,6 +24,9 @@ TARGET_MEAN_M = 0.10
 TARGET_BASELINE_M = 1.5
 
 
+#: conditions flown per trial (flights = GROUPS × trials)
+GROUPS = len(ENVIRONMENTS)
+
 def scenario(env: Environment, i: int, data: Path) -> Scenario:
     """Trial i of an environment (seeded: the same i gives the same flight)."""
     k = [e.key for e in ENVIRONMENTS].index(env.key)

@@ -27,8 +27,8 @@ from companion.config import VisionConfig
 from companion.experiments import environments
 from companion.experiments.data import ENVIRONMENTS, data_dir
 from companion.experiments.runner import LANDING_STATES, Report, TrialSpec, by_group, fmt
-from companion.sim.harness import Fault, Scenario, build_world
-from companion.sim.render import Renderer, SensorEffects
+from companion.sim.harness import Fault, Scenario, build_world, sensor_effects
+from companion.sim.render import Renderer
 from companion.sim.vehicle import VehicleParams
 from companion.teach.store import KeyframeStore, StoredKeyframe
 from companion.types import Attitude, Fix, Frame
@@ -38,13 +38,16 @@ from companion.vision.localizer import Localizer
 
 NAME = "lens"
 TITLE = "Failed localisations during landing: fisheye vs pinhole (thesis Fig. 4.2)"
-DEFAULT_TRIALS = 3  # flights per environment
+DEFAULT_TRIALS = 2  # flights per environment
 EVERY = 3  # every 3rd landing frame is re-seen
 LENSES = ("fisheye", "pinhole")
 VIRTUAL_FOV_DEG = {"pinhole": 60.0}
 POST = "companion.experiments.lens:resee"
 HEIGHT_BINS = (0.0, 1.0, 2.0, 4.0, 6.0, 13.0)
 
+
+#: conditions flown per trial (flights = GROUPS × trials)
+GROUPS = len(ENVIRONMENTS)
 
 def attach(specs: list[TrialSpec], per_group: int) -> None:
     """Mark the first `per_group` flights of each group to be re-seen through both lenses."""
@@ -117,7 +120,7 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
         cam = load_camera(lens)
         vcfg = vision.model_copy(update={"virtual_fov_deg": VIRTUAL_FOV_DEG[lens]}) if lens in VIRTUAL_FOV_DEG else vision
         loc = Localizer(cam, vcfg)
-        renderer = Renderer(cam, world, None if sc.effects else SensorEffects.none(), seed=sc.seed)
+        renderer = Renderer(cam, world, sensor_effects(sc), seed=sc.seed)
         rdir = flight / f"seen_{lens}"
         shutil.rmtree(rdir, ignore_errors=True)
         (rdir / "live").mkdir(parents=True)

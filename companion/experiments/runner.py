@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import importlib
 import json
+import logging
 import math
 import statistics
 import sys
@@ -89,7 +90,7 @@ def make_config(overrides: dict[str, dict[str, Any]], record_live: bool = False)
 def flight_summary(out_dir: Path) -> dict[str, Any]:
     """Landing-phase vision statistics and the key points of the flown path, from frames.jsonl."""
     path = out_dir / "frames.jsonl"
-    attempts = nofix = 0
+    attempts = nofix = first_miss = 0
     first = top = start = None
     max_h = 0.0
     if path.is_file():
@@ -113,7 +114,9 @@ def flight_summary(out_dir: Path) -> dict[str, Any]:
                     if "attempt" in rec:
                         attempts += 1
                         nofix += "nofix" in rec
-    return {"landing_attempts": attempts, "landing_nofix": nofix,
+                        kfs = rec["attempt"].get("kfs") or [None]
+                        first_miss += "fix" not in rec or rec["fix"].get("kf") != kfs[0]
+    return {"landing_attempts": attempts, "landing_nofix": nofix, "landing_first_kf_missed": first_miss,
             "landing_failed_pct": round(100.0 * nofix / attempts, 2) if attempts else None,
             "track": {"init": first, "top": top, "start": start, "landing_max_height_m": round(max_h, 2)}}
 
@@ -133,6 +136,7 @@ def run_spec(spec: TrialSpec) -> dict[str, Any]:
     """Fly one trial (in a worker process) and return its result row."""
     from companion.sim.trial import run_trial
 
+    logging.getLogger("companion").setLevel(logging.ERROR)  # the flight's warnings are in its record, not on stderr
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sc = spec.scenario
@@ -239,7 +243,8 @@ def by_group(results: Iterable[dict[str, Any]]) -> dict[str, list[dict[str, Any]
 
 # ---------------------------------------------------------------------------------------------- output
 
-def fmt(v: Any, digits: int = 3) -> str:
+def fmt(v: Any, digits: int | None = None) -> str:
+    """A table cell: fixed `digits` decimals, or by magnitude (0.004, 2.89, 17.8, 193) when None."""
     if v is None:
         return "–"
     if isinstance(v, bool):
@@ -247,11 +252,15 @@ def fmt(v: Any, digits: int = 3) -> str:
     if isinstance(v, float):
         if not math.isfinite(v):
             return "–"
-        return f"{v:.{digits}f}"
+        if digits is None:
+            a = abs(v)
+            digits = 3 if a < 1 else 2 if a < 10 else 1 if a < 100 else 0
+        out = f"{v:.{digits}f}"
+        return out.lstrip("-") if float(out) == 0 else out
     return str(v)
 
 
-def markdown_table(columns: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 3) -> str:
+def markdown_table(columns: Sequence[str], rows: Sequence[Sequence[Any]], digits: int | None = None) -> str:
     head = "| " + " | ".join(columns) + " |"
     sep = "|" + "|".join("---" for _ in columns) + "|"
     body = ["| " + " | ".join(fmt(v, digits) for v in row) + " |" for row in rows]

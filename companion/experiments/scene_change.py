@@ -1,6 +1,7 @@
 """Thesis Fig. 4.3: a van parked beside the takeoff point is driven further away before the landing.
 
-The van is a 5 × 2 × 2 m textured box on the shipped park lawn, its long side facing the takeoff point
+The van is a 5 × 2 × 2 m box on the shipped park lawn, textured with stones (more features than a real
+van's panels, so being drawn toward it is a strict test), its long side facing the takeoff point
 at 4 ft or 16 ft, on the side away from the takeoff climb (so the vehicle never flies over it). When the
 app leaves ASCEND_RECORD (the teach is over) the van is moved along the same bearing to 16 ft or 41 ft.
 Cases as in the thesis: short-med (4 → 16 ft), short-long (4 → 41 ft), med-long (16 → 41 ft).
@@ -29,13 +30,23 @@ WITHIN_M = 0.3
 TARGET_SHARE = 0.9
 
 
-def van_setup(sc: Scenario, gap0_ft: float, gap1_ft: float) -> tuple[dict[str, Any], Fault, float]:
-    """The van box (world file entry), the fault that moves it after the teach, and its bearing (rad)."""
-    bearing = climb_bearing(sc) + math.pi
+#: the van's texture: stones, richer in features than a real van's panels (a strict test of being drawn)
+VAN_TEXTURE = "textures/gravel_stones-on-grass_polyhaven-aerial_rocks_01.jpg"
+
+
+#: conditions flown per trial (flights = GROUPS × trials)
+GROUPS = len(CASES)
+
+def van_setup(sc: Scenario, gap0_ft: float, gap1_ft: float, name: str = "van",
+              side_rad: float = math.pi) -> tuple[dict[str, Any], Fault, float]:
+    """A van (world file entry) `side_rad` off the climb's bearing (default: opposite it), the fault that
+    moves it outward after the teach, and its bearing (rad)."""
+    bearing = climb_bearing(sc) + side_rad
     n0, e0 = van_centre(gap0_ft * FT, bearing)
     n1, e1 = van_centre(gap1_ft * FT, bearing)
-    box = {"name": "van", "north": n0, "east": e0, "yaw_deg": math.degrees(bearing) + 90.0}
-    return box, Fault("move_box", state="PASSIVE", duration_s=1.0, name="van", north=n1, east=e1), bearing
+    box = {"name": name, "north": n0, "east": e0, "yaw_deg": math.degrees(bearing) + 90.0, "texture": VAN_TEXTURE,
+           "gsd_m_per_px": 0.004, "brightness": 1.0}
+    return box, Fault("move_box", state="PASSIVE", duration_s=1.0, name=name, north=n1, east=e1), bearing
 
 
 def plan(trials: int, out: Path, data: Path | None = None) -> list[TrialSpec]:

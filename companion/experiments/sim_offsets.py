@@ -36,6 +36,9 @@ SURFACE_GSD = 0.004
 CONFIG = {"teach": {"top_m": 8.0}, "control": {"landing_start_height_m": 10.0}}
 
 
+#: conditions flown per trial (flights = GROUPS × trials)
+GROUPS = 1
+
 def plan(trials: int, out: Path, data: Path | None = None) -> list[TrialSpec]:
     """`trials` flights cycling through the thesis' five start offsets."""
     tex = str(packaged_texture(SURFACE))
