@@ -108,6 +108,21 @@ class SitlCamera:
         self._seq = 0
         #: wall time of each rendered frame (ms), for the test's figures
         self.render_ms: list[float] = []
+        #: frames handed out by next_frame (the consumer's frame rate)
+        self.frames_served = 0
+
+    def set_clock(self, clock: Callable[[], float]) -> None:
+        """Use another clock for timestamps and pacing (e.g. the simulator's); call before start()."""
+        self._clock = clock
+
+    @property
+    def renderer(self) -> ImageRenderer:
+        return self._renderer
+
+    @property
+    def images_wanted(self) -> bool:
+        """The consumer's last want_images hint."""
+        return self._wanted
 
     @property
     def truth(self) -> TruePose | None:
@@ -164,6 +179,7 @@ class SitlCamera:
         except TimeoutError:
             return None
         self._new.clear()
+        self.frames_served += 1
         return self._frame
 
     async def _render_loop(self) -> None:
@@ -179,7 +195,8 @@ class SitlCamera:
                 self._seq += 1
                 self._new.set()
             next_t += self._period
-            await asyncio.sleep(max(0.0, next_t - self._clock()))
+            while self._clock() < next_t and not self._closed:  # the clock may run slower than the wall's
+                await asyncio.sleep(0.005)
             if self._clock() - next_t > self._period:  # rendering is slower than fps: newest pose wins
                 next_t = self._clock()
 

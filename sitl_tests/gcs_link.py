@@ -28,6 +28,8 @@ from companion.io.ardupilot_modes import ARDUCOPTER_MODE_NAMES
 
 MAV = mavutil.mavlink
 COPTER_MODE_NUMBERS = {name: number for number, name in ARDUCOPTER_MODE_NAMES.items()}
+#: autopilot messages whose time_boot_ms gives SITL's clock
+_CLOCK_MESSAGES = frozenset({"ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"})
 MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
                     5: "IN_PROGRESS", 6: "CANCELLED"}
 
@@ -61,6 +63,8 @@ class GcsLink:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
         self.target_system = target_system
         self.latest: dict[str, Any] = {}
+        #: newest autopilot time_boot_ms (s) and the local monotonic time it arrived (for SimClock)
+        self.boot_time: tuple[float, float] | None = None
         self.texts: list[str] = []
         self._subs: dict[str, list[tuple[asyncio.AbstractEventLoop, asyncio.Queue[Any]]]] = {}
         self._sub_lock = threading.Lock()
@@ -89,6 +93,9 @@ class GcsLink:
             if name == "HEARTBEAT" and msg.get_srcComponent() != 1:
                 continue  # the companion's heartbeat, forwarded by the autopilot
             self.latest[name] = msg
+            boot_ms = getattr(msg, "time_boot_ms", None) if name in _CLOCK_MESSAGES else None
+            if boot_ms is not None and (self.boot_time is None or boot_ms / 1000.0 >= self.boot_time[0]):
+                self.boot_time = (boot_ms / 1000.0, time.monotonic())
             if name == "STATUSTEXT":
                 self.texts.append(msg.text)
             with self._sub_lock:

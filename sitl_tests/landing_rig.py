@@ -6,9 +6,13 @@ bridge, and the companion application run with its real adapters.
   the GPS glitch ramp and SITL's ground truth (SIM_STATE).
 - The camera bridge renders from SIM_STATE and is the app's FrameSource; it lives outside the
   companion, like a real camera, so killing the companion leaves it running.
-- Speed: rendering (~40-90 ms per frame) and vision share two cores with SITL, so the flight phases
-  in which the app uses its camera (takeoff teach, the landing) run at `vision_speedup` (real time),
-  the rest (EKF settling, the mission's cruise) faster. SIM_SPEEDUP is changed at run time.
+- Time: the app, its vehicle adapter and the camera bridge all run on SITL's clock (`SimClock`:
+  the autopilot's time_boot_ms, extrapolated between messages), as the built-in simulator runs the app
+  on its own clock. SITL's speed can then change at run time (SIM_SPEEDUP) without changing what the
+  app sees: while the app uses its camera (takeoff teach, landing) a governor holds SITL at the speed
+  at which the app still gets ~12 frames per simulated second (rendering ~25 ms and vision ~15-50 ms
+  of CPU per frame share two cores with SITL and whatever else runs), never above `vision_speedup`;
+  the rest (EKF settling, the mission's cruise) runs at `cruise_speedup`.
 - Landing error: the true touchdown point (SIM_STATE) against the true takeoff point (SIM_STATE at
   arming), never the drifting EKF.
 """
@@ -16,8 +20,10 @@ bridge, and the companion application run with its real adapters.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
+import sqlite3
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,10 +34,10 @@ import numpy as np
 import pytest
 
 from companion.app import App, RunResult
-from companion.config import CameraConfig, Config, RangefinderConfig, VehicleConfig
+from companion.config import CameraConfig, Config, ControlConfig, RangefinderConfig, VehicleConfig
 from companion.io.mavlink_rangefinder import MavlinkRangefinder
 from companion.io.mavsdk_vehicle import MavsdkVehicle
-from companion.sim.render import Renderer
+from companion.sim.render import Renderer, SensorEffects
 from companion.sim.world import World
 from companion.teach.store import KeyframeStore
 from companion.vision.camera import calibration_hash, load_camera
@@ -50,6 +56,33 @@ METRES_PER_DEG_LAT = 6378137.0 * math.pi / 180.0
 MISSION_ALT_M = 10.0
 FLY_OUT_M = 30.0
 RTL_SEQ = 4
+
+
+#: the governor keeps the app's frame rate (frames per SITL second) in this band ...
+GOVERNOR_FPS = (11.0, 14.0)
+#: ... within these speedups; below ~0.4 MAVSDK's own 3 s heartbeat timeout (wall clock) would trip
+GOVERNOR_SPEEDUP = (0.4, 1.0)
+GOVERNOR_PERIOD_S = 2.0
+
+
+class SimClock:
+    """SITL's time in seconds since boot: the newest time_boot_ms on the test link plus the wall time
+    since it arrived times the current speedup (at most `max_ahead_s`), never going backwards."""
+
+    def __init__(self, gcs: GcsLink, speedup: Callable[[], float], max_ahead_s: float = 0.25) -> None:
+        self._gcs = gcs
+        self._speedup = speedup
+        self._max_ahead = max_ahead_s
+        self._last = 0.0
+
+    def __call__(self) -> float:
+        bt = self._gcs.boot_time
+        if bt is not None:
+            boot_s, wall = bt
+            t = boot_s + min((time.monotonic() - wall) * self._speedup(), self._max_ahead)
+            if t > self._last:
+                self._last = t
+        return self._last
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,10 +105,19 @@ class Weather:
         return math.hypot(self.drift_north_m, self.drift_east_m)
 
 
+#: Position-loop gains for ArduCopter. Its GUIDED velocity response lags ~0.3 s dead time plus ~0.5 s rise
+#: (jerk-limited shaping PSC_JERK_NE 5 m/s³, WP_ACC 2.5 m/s², then the attitude loop); ControlConfig's
+#: defaults (kp 1.6, ki 0.4), tuned on the built-in simulator's faster velocity loop, limit-cycle on it
+#: (0.15-0.2 m circles at the 1 m hold, which never aligns: LANDING_TIMEOUT). Measured in SITL.
+ARDUCOPTER_GAINS = {"kp": 0.8, "ki": 0.2}
+
+
 def landing_config(url: str, fps: float) -> Config:
-    """The app's configuration for SITL: defaults, plus the link, DISTANCE_SENSOR, the camera rate."""
+    """The app's configuration for SITL: defaults, plus the link, DISTANCE_SENSOR, the camera rate and
+    the position-loop gains for ArduCopter."""
     return Config(vehicle=VehicleConfig(url=url, connect_timeout_s=60.0, command_timeout_s=3.0),
-                  rangefinder=RangefinderConfig(kind="mavlink"), camera=CameraConfig(fps=fps))
+                  rangefinder=RangefinderConfig(kind="mavlink"), camera=CameraConfig(fps=fps),
+                  control=ControlConfig(**ARDUCOPTER_GAINS))
 
 
 @dataclass
@@ -114,8 +156,13 @@ class Rig:
         self.lives: list[Life] = []
         self.takeoff_truth: tuple[float, float] | None = None
         self.speedup = proc.config.speedup
+        self.clock = SimClock(gcs, lambda: self.speedup)
         self._lens = load_camera(cfg.camera.calibration)
         self.t0 = time.monotonic()
+        self._governor: asyncio.Task[None] | None = None
+        self._vision_speed = min(vision_speedup, 1.0)
+        #: (SITL time, speedup, frames per SITL second) at each governor step, for the report
+        self.speed_log: list[tuple[float, float, float]] = []
 
     # ---- set-up ----------------------------------------------------------------------------------
     @classmethod
@@ -128,9 +175,12 @@ class Rig:
         gcs = GcsLink(gcs_port)
         cfg = landing_config(proc.config.url, fps)
         lens = load_camera(cfg.camera.calibration)
-        renderer = Renderer(lens, World.default()) if with_camera else _NoRenderer()
+        # SITL's body rates are tiny: motion blur (half the render time) is left out, the other effects stay
+        renderer = Renderer(lens, World.default(), SensorEffects(motion_blur_exposure_s=0.0)) if with_camera \
+            else _NoRenderer()
         camera = SitlCamera(gcs, renderer, proc.config.home, fps=fps, pose_rate_hz=50.0, min_height_m=0.15)
         rig = cls(proc, gcs, camera, workdir, cfg, vision_speedup, cruise_speedup)
+        camera.set_clock(rig.clock)
         try:
             if with_camera:  # the first renders build the renderer's caches (~1 s): not during the takeoff
                 for h in (0.3, 8.0):
@@ -147,6 +197,7 @@ class Rig:
         return rig
 
     async def close(self) -> None:
+        await self._stop_governor()
         for life in self.lives:
             if not life.task.done():
                 life.task.cancel()
@@ -158,7 +209,7 @@ class Rig:
     # ---- the companion ---------------------------------------------------------------------------
     async def start_companion(self, max_duration_s: float = 600.0) -> Life:
         """A new companion process: new MAVSDK link on SERIAL0, new App, the same keyframe store."""
-        vehicle = MavsdkVehicle(self.cfg.vehicle)
+        vehicle = MavsdkVehicle(self.cfg.vehicle, clock=self.clock)
         rangefinder = MavlinkRangefinder(vehicle, self.cfg.rangefinder)
         records: list[dict[str, Any]] = []
 
@@ -167,11 +218,13 @@ class Rig:
             if truth is not None:
                 rec["truth"] = [truth.north, truth.east, -truth.down]
             rec["wall_t"] = time.monotonic() - self.t0
+            rec["speedup"] = self.speedup
             records.append(rec)
 
         app = App(self.cfg, vehicle=vehicle, frames=self.camera, rangefinder=rangefinder,
                   localizer=Localizer(self._lens, self.cfg.vision), store_path=self.store_path,
-                  calibration_hash=calibration_hash(self._lens), record_dir=self.workdir / f"life{len(self.lives)}",
+                  calibration_hash=calibration_hash(self._lens), clock=self.clock,
+                  record_dir=self.workdir / f"life{len(self.lives)}",
                   exit_when_done=True, frame_hook=hook, max_duration_s=max_duration_s)
         task = asyncio.get_running_loop().create_task(app.run(), name=f"companion{len(self.lives)}")
         life = Life(app, vehicle, task, records)
@@ -231,8 +284,8 @@ class Rig:
         return math.hypot(n - tn, e - te)
 
     def sim_time(self) -> float:
-        """SITL's own clock (s since boot), from GLOBAL_POSITION_INT."""
-        return float(self.gcs.latest["GLOBAL_POSITION_INT"].time_boot_ms) / 1000.0
+        """SITL's own clock (s since boot)."""
+        return self.clock()
 
     def mission_seq(self) -> int:
         mc = self.gcs.latest.get("MISSION_CURRENT")
@@ -267,27 +320,79 @@ class Rig:
             await self.gcs.set_param("SIM_SPEEDUP", speedup)
             self.speedup = speedup
 
+    async def vision_phase(self) -> None:
+        """The app uses its camera from now on: the governor sets SITL's speed."""
+        if isinstance(self.camera.renderer, _NoRenderer):
+            await self.set_speedup(self.vision_speedup)
+            return
+        await self.set_speedup(self._vision_speed)
+        if self._governor is None:
+            self._governor = asyncio.get_running_loop().create_task(self._govern(), name="sitl.governor")
+
+    async def cruise_phase(self) -> None:
+        """The app only watches: SITL runs fast."""
+        await self._stop_governor()
+        await self.set_speedup(self.cruise_speedup)
+
+    async def _stop_governor(self) -> None:
+        task, self._governor = self._governor, None
+        if task is not None:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+
+    async def _govern(self) -> None:
+        lo_fps, hi_fps = GOVERNOR_FPS
+        lo, hi = GOVERNOR_SPEEDUP[0], min(GOVERNOR_SPEEDUP[1], self.vision_speedup)
+        n0, t0 = self.camera.frames_served, self.clock()
+        while True:
+            await asyncio.sleep(GOVERNOR_PERIOD_S)
+            n, t = self.camera.frames_served, self.clock()
+            if t - t0 < 0.2:
+                continue
+            fps = (n - n0) / (t - t0)
+            n0, t0 = n, t
+            if not self.camera.images_wanted:
+                continue
+            new = self.speedup
+            if fps < lo_fps:
+                new = max(lo, round(self.speedup * max(0.6, fps / lo_fps), 2))
+            elif fps > hi_fps:
+                new = min(hi, round(self.speedup * 1.2, 2))
+            self.speed_log.append((t, self.speedup, fps))
+            if new != self.speedup:
+                log.info("SITL speedup %.2f -> %.2f (app at %.1f frames per SITL second)", self.speedup, new, fps)
+                self._vision_speed = new
+                await self.set_speedup(new)
+
     # ---- flying ---------------------------------------------------------------------------------
     def mission(self) -> list[MissionItem]:
-        """Take off to MISSION_ALT_M, two waypoints FLY_OUT_M out, RTL (seq RTL_SEQ). Item 0 is home."""
+        """Item 0 is home; take off to MISSION_ALT_M, a waypoint FLY_OUT_M north, a loiter (unlimited)
+        FLY_OUT_M north and 10 m east, RTL (seq RTL_SEQ). The test moves the mission on from the loiter
+        once the drift is in (`continue_mission`): the teach may take long on a loaded machine, and the
+        mission must not reach its RTL item before the app has finished it."""
         lat, lon, *_ = (float(x) for x in self.proc.config.home.split(","))
         return [
             MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, lat, lon, 0.0, frame=MAV.MAV_FRAME_GLOBAL),
             MissionItem(MAV.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, MISSION_ALT_M),
             MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, *offset_latlon(lat, lon, FLY_OUT_M, 0.0), MISSION_ALT_M),
-            MissionItem(MAV.MAV_CMD_NAV_WAYPOINT, *offset_latlon(lat, lon, FLY_OUT_M, 10.0), MISSION_ALT_M),
+            MissionItem(MAV.MAV_CMD_NAV_LOITER_UNLIM, *offset_latlon(lat, lon, FLY_OUT_M, 10.0), MISSION_ALT_M),
             MissionItem(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH),
         ]
+
+    async def continue_mission(self, seq: int) -> None:
+        await self.gcs.command(MAV.MAV_CMD_DO_SET_MISSION_CURRENT, seq, what=f"mission item {seq}")
 
     async def arm_for_takeoff(self) -> None:
         """GUIDED, arm (waits out the EKF's settling), then real time for the teach; records the true takeoff point."""
         await self.gcs.arm("GUIDED")
         self.takeoff_truth = self.truth_ne()
-        await self.set_speedup(self.vision_speedup)
+        await self.vision_phase()
+
+    async def upload_mission(self) -> None:
+        await self.gcs.upload_mission(self.mission())
 
     async def start_mission(self) -> None:
-        """Upload the mission, arm in GUIDED and start it in AUTO (takeoff item first)."""
-        await self.gcs.upload_mission(self.mission())
+        """Arm in GUIDED and start the uploaded mission in AUTO (takeoff item first)."""
         await self.arm_for_takeoff()
         await self.gcs.set_mode("AUTO")
         await self.gcs.command(MAV.MAV_CMD_MISSION_START, 0, 0, what="mission start")
@@ -309,19 +414,39 @@ class Rig:
             await self.sim_sleep(weather.drift_ramp_s / steps)
 
     async def cruise_then_return(self, weather: Weather, timeout_s: float) -> None:
-        """After the teach: cruise fast with the drift ramping in, back to real time once the RTL item runs."""
-        await self.set_speedup(self.cruise_speedup)
+        """After the teach: cruise fast to the loiter, ramp the drift in there, then on to the RTL item,
+        back to vision speed as it starts."""
+        await self.cruise_phase()
+        await self.until(lambda: self.mission_seq() == RTL_SEQ - 1, timeout_s, "the mission's loiter item")
+        await self.until(lambda: self.horizontal_speed() < 0.5 and self.true_height() > MISSION_ALT_M - 1.0,
+                         timeout_s, "loitering")
         await self.ramp_drift(weather)
-        await self.until(lambda: self.mission_seq() >= RTL_SEQ, timeout_s, "the mission's RTL item")
-        await self.set_speedup(self.vision_speedup)
+        await self.sim_sleep(3.0)  # the EKF settles on the drifted GPS
+        await self.continue_mission(RTL_SEQ)
+        await self.until(lambda: self.mission_seq() >= RTL_SEQ, 10.0, "the mission's RTL item")
+        await self.vision_phase()
 
     async def land_and_disarm(self, timeout_s: float) -> None:
         """The test ends the flight: the autopilot's LAND, fast, until disarmed."""
         if self.gcs.armed:
             if self.gcs.mode != "LAND":
                 await self.gcs.set_mode("LAND")
-            await self.set_speedup(self.cruise_speedup)
+            await self.cruise_phase()
             await self.until(lambda: not self.gcs.armed, timeout_s, "landed and disarmed")
+
+
+def store_count(path: Path) -> int:
+    """Keyframes in the store right now (read beside the app's own connection; SQLite WAL)."""
+    with contextlib.closing(sqlite3.connect(path)) as conn:
+        return int(conn.execute("SELECT COUNT(*) FROM keyframes").fetchone()[0])
+
+
+def store_complete(path: Path) -> bool:
+    store = KeyframeStore.open(path)
+    try:
+        return store.complete
+    finally:
+        store.close()
 
 
 def store_keyframes(path: Path) -> list[Any]:

@@ -22,7 +22,7 @@ from typing import Any
 
 import pytest
 
-from sitl_tests.landing_rig import RTL_SEQ, Life, Rig, Weather, store_keyframes
+from sitl_tests.landing_rig import RTL_SEQ, Life, Rig, Weather, store_complete, store_count, store_keyframes
 from sitl_tests.launcher import SitlProcess
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow]
@@ -50,12 +50,31 @@ def transition(life: Life, to: str) -> dict[str, Any]:
     return found[0]
 
 
+async def start_with_mission(rig: Rig) -> Life:
+    """Upload the mission, then start the companion (it reads the mission when it connects: MavsdkVehicle
+    does not notice a mission uploaded later by another ground station, see the SITL notes)."""
+    await rig.upload_mission()
+    life = await rig.start_companion()
+    assert life.vehicle.mission_commands.get(RTL_SEQ) == 20 or await _mission_known(life), \
+        f"the companion does not know the mission's RTL item: {life.vehicle.mission_commands}"
+    return life
+
+
+async def _mission_known(life: Life, timeout_s: float = 20.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if life.vehicle.mission_commands.get(RTL_SEQ) == 20:
+            return True
+        await asyncio.sleep(0.1)
+    return False
+
+
 async def fly_to_landing(rig: Rig, life: Life, weather: Weather | None) -> None:
     """Mission with teach, cruise (with the drift ramp), RTL item; returns once the app has taken over."""
     await rig.start_mission()
-    await rig.until(lambda: life.state == "PASSIVE", 240, "the teach finished (PASSIVE)")
+    await rig.until(lambda: life.state not in ("IDLE", "ASCEND_RECORD"), 300, "the teach finished (PASSIVE)")
     assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
-    assert life.vehicle.mission_commands.get(RTL_SEQ) == 20, "the companion does not know the mission's RTL item"
+    assert rig.mission_seq() < RTL_SEQ
     await rig.cruise_then_return(weather or Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5), 120)
     await rig.until(lambda: life.state not in ("PASSIVE",), 120, "the companion took over after RTL")
     assert life.states[:4] == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN"], life.states
@@ -84,7 +103,12 @@ async def test_takeoff_records_keyframes(sitl: Callable[..., SitlProcess], tmp_p
         await rig.guided_takeoff(10.0)
         await rig.until(lambda: life.state == "ASCEND_RECORD", 10, "ASCEND_RECORD on arming")
         await rig.until(lambda: rig.store_path.exists(), 60, "the keyframe store created")
+        # keyframes are on disk the moment they are taken, while the app is still recording
+        await rig.until(lambda: store_count(rig.store_path) >= 10 or life.state != "ASCEND_RECORD", 120,
+                        "10 keyframes stored")
+        assert life.state == "ASCEND_RECORD" and not store_complete(rig.store_path)
         await rig.until(lambda: life.state != "ASCEND_RECORD", 240, "the teach finished")
+        assert store_complete(rig.store_path)
         assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
         assert transition(life, "PASSIVE")["event"] == "TEACH_DONE"
 
@@ -124,6 +148,7 @@ async def plain_rtl_error(sitl: Callable[..., SitlProcess], workdir: Path, weath
     rig = await Rig.start(sitl, workdir, params, vision_speedup=CRUISE_SPEEDUP, cruise_speedup=CRUISE_SPEEDUP,
                           with_camera=False)
     try:
+        await rig.upload_mission()
         await rig.start_mission()
         await rig.until(lambda: rig.true_height() > 7.5, 120, "the climb through the teach height")
         await rig.cruise_then_return(weather, 120)
@@ -144,7 +169,7 @@ async def test_precision_landing_beats_plain_rtl_with_drift_and_wind(sitl: Calla
     rig = await Rig.start(sitl, tmp_path / "pl", WEATHER.params(), vision_speedup=VISION_SPEEDUP,
                           cruise_speedup=CRUISE_SPEEDUP)
     try:
-        life = await rig.start_companion()
+        life = await start_with_mission(rig)
         await fly_to_landing(rig, life, WEATHER)
         drift_at_takeover = rig.ekf_error()
         await rig.finish(life, 300)
@@ -177,7 +202,7 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
     rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
                           cruise_speedup=CRUISE_SPEEDUP)
     try:
-        life = await rig.start_companion()
+        life = await start_with_mission(rig)
         await fly_to_landing(rig, life, weather)
         await descending_below(rig, life, 5.0, 120)
         sent_before = life.vehicle.stats.setpoints_sent
@@ -191,12 +216,14 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
         assert life.vehicle.control_lost_to is not None and life.vehicle.control_lost_to.value == "LOITER"
         sent_at_release = life.vehicle.stats.setpoints_sent
         assert sent_at_release > sent_before  # it was flying the vehicle until then
-        # the pilot keeps the vehicle: no mode change and no setpoint from the app for 10 s
-        t_hold = time.monotonic()
-        while time.monotonic() - t_hold < 10.0:
+        # the pilot keeps the vehicle: no mode change and no setpoint from the app for 10 s of SITL time
+        # (without an RC transmitter LOITER reads the throttle stick low and descends: the pilot's choice)
+        h_pilot = rig.true_height()
+        t_hold = rig.sim_time()
+        while rig.sim_time() - t_hold < 10.0:
             assert rig.gcs.mode == "LOITER", f"mode changed to {rig.gcs.mode} after the pilot chose LOITER"
-            assert rig.gcs.armed and rig.true_height() > 0.5
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.05)
+        h_after = rig.true_height()
         assert life.vehicle.stats.setpoints_sent - sent_at_release <= 2  # at most what was in flight
         assert life.state == "FALLBACK"
         assert any("PL FALLBACK: pilot changed mode" in t for t in rig.gcs.texts), rig.gcs.texts[-10:]
@@ -206,8 +233,9 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
         await rig.close()
     assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "FALLBACK", "IDLE"], \
         life.app.result.transitions
-    print(f"\nSITL (c) pilot LOITER mid-descent: released in {t_release:.2f} s (wall, incl. the mode command's "
-          f"round trip), states {life.states}, wall {time.monotonic() - t_wall:.0f} s")
+    print(f"\nSITL (c) pilot LOITER mid-descent at {h_pilot:.2f} m: released {t_release:.2f} s (wall) after the "
+          f"mode showed LOITER; LOITER kept for 10 s (height then {h_after:.2f} m); states {life.states}, "
+          f"wall {time.monotonic() - t_wall:.0f} s")
 
 
 # ---------------------------------------------------------------------------------------------------- (d)
@@ -219,7 +247,7 @@ async def test_killed_companion_guided_timeout_then_restart_resumes(sitl: Callab
     rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
                           cruise_speedup=CRUISE_SPEEDUP)
     try:
-        first = await rig.start_companion()
+        first = await start_with_mission(rig)
         await fly_to_landing(rig, first, weather)
         await descending_below(rig, first, 4.5, 120)
         h_kill = rig.true_height()

@@ -388,7 +388,9 @@ class LandingMachine:
         sf, now = self.cfg.safety, inp.now
         if inp.vehicle is None or now - inp.vehicle.t > sf.telemetry_timeout_s:
             return "telemetry"
-        if inp.range is None or not inp.range.usable or now - inp.range.t > sf.rangefinder_timeout_s:
+        if inp.range is None or now - inp.range.t > sf.rangefinder_timeout_s:
+            return "rangefinder"
+        if not inp.range.usable and not self._near_ground(inp):  # below its minimum range at touchdown
             return "rangefinder"
         if self.state is not S.FINAL_DESCENT and (inp.frame_t is None or now - inp.frame_t > sf.camera_timeout_s):
             return "camera"
@@ -548,9 +550,24 @@ class LandingMachine:
             out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
             return None, ""
         h = self._height if self._height is not None else 0.0
+        if self._near_ground(inp):
+            # The last centimetres straight down: a horizontal command into the ground (integral and
+            # disturbance terms grow while the vehicle cannot move) keeps ArduCopter's land detector
+            # from ever seeing the touchdown, and the vehicle would sit armed with its motors running.
+            self.pc.reset()
+            out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
+            return None, ""
         vel = self.pc.update(inp.now, self.target() - pos, max(h, 0.0), self._velocity(inp))
         out.setpoint = Setpoint(float(vel[0]), float(vel[1]), c.final_descent_speed_m_s)
         return None, ""
+
+    def _near_ground(self, inp: Inputs) -> bool:
+        """Final descent below the last visual height, or inside the rangefinder's dead zone near the ground."""
+        if self.state is not S.FINAL_DESCENT or self._height is None:
+            return False
+        low = self.cfg.control.final_visual_min_m
+        dead_zone = inp.range is not None and not inp.range.usable and self._height < 2.0 * low
+        return dead_zone or self._height < low
 
     def _terminal(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
         v = inp.vehicle
