@@ -205,7 +205,10 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
         life = await start_with_mission(rig)
         await fly_to_landing(rig, life, weather)
         await descending_below(rig, life, 5.0, 120)
+        sent_earlier = life.vehicle.stats.setpoints_sent
+        await rig.sim_sleep(0.5)
         sent_before = life.vehicle.stats.setpoints_sent
+        assert sent_before > sent_earlier and life.vehicle.in_control  # the app is flying the vehicle
         t_pilot = time.monotonic()
         await rig.gcs.set_mode("LOITER")  # the pilot takes over
         await rig.until(lambda: life.state == "FALLBACK", 3, "FALLBACK after the pilot's mode change")
@@ -215,7 +218,6 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
         assert not life.vehicle.in_control
         assert life.vehicle.control_lost_to is not None and life.vehicle.control_lost_to.value == "LOITER"
         sent_at_release = life.vehicle.stats.setpoints_sent
-        assert sent_at_release > sent_before  # it was flying the vehicle until then
         # the pilot keeps the vehicle: no mode change and no setpoint from the app for 10 s of SITL time
         # (without an RC transmitter LOITER reads the throttle stick low and descends: the pilot's choice)
         h_pilot = rig.true_height()
@@ -265,7 +267,6 @@ async def test_killed_companion_guided_timeout_then_restart_resumes(sitl: Callab
                 break
             assert dt < GUID_TIMEOUT_S + 4.0, f"still moving {dt:.1f} s after the companion died ({speed:.2f} m/s)"
             await asyncio.sleep(0.02)
-        t_stopped = rig.sim_time() - t_kill
         assert still_moving_at > GUID_TIMEOUT_S - 1.0, "stopped before GUID_TIMEOUT: not the timeout's work"
         assert rig.gcs.mode == "GUIDED" and rig.gcs.armed
         await rig.sim_sleep(2.0)
@@ -286,6 +287,7 @@ async def test_killed_companion_guided_timeout_then_restart_resumes(sitl: Callab
                                              "FINAL_DESCENT", "LANDED"], second.app.result.transitions
     assert second.app.result.transitions[0]["event"] == "RESUMED"
     assert err < PRECISION_LIMIT_M
-    print(f"\nSITL (d) companion killed at {h_kill:.2f} m: still moving {still_moving_at:.1f} s, stopped "
-          f"{t_stopped:.1f} s after (SITL time), holding at {h_hold:.2f} m; restarted: {second.states}, "
+    print(f"\nSITL (d) companion killed at {h_kill:.2f} m: the vehicle flew the last setpoint for "
+          f"{still_moving_at:.1f} s (SITL time; GUID_TIMEOUT {GUID_TIMEOUT_S:g} s), then held at {h_hold:.2f} m in "
+          f"GUIDED; restarted: {second.states}, "
           f"landing error {err:.3f} m; wall {time.monotonic() - t_wall:.0f} s")

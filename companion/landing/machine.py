@@ -351,9 +351,7 @@ class LandingMachine:
         v, now = inp.vehicle, inp.now
         if inp.command is Command.ABORT:
             return Event.ABORT_COMMAND, ""
-        if inp.fault:
-            return Event.PIPELINE_ERROR, inp.fault
-        if v is not None:
+        if v is not None:  # before pipeline faults: a setpoint refused because the pilot took over is his
             if v.mode is FlightMode.GUIDED:
                 self.guided_seen = True
             elif self.guided_seen:
@@ -362,6 +360,8 @@ class LandingMachine:
                 return Event.CONTROL_REFUSED, v.mode.value
             if not v.armed:
                 return Event.PILOT_OVERRIDE, "disarmed"
+        if inp.fault:
+            return Event.PIPELINE_ERROR, inp.fault
         if self.takeover_at is not None and now - self.takeover_at > sf.landing_timeout_s:
             return Event.LANDING_TIMEOUT, f"{now - self.takeover_at:.0f} s"
         stale = self._stale(inp)
