@@ -230,10 +230,10 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
         assert life.state == "FALLBACK"
         assert any("PL FALLBACK: pilot changed mode" in t for t in rig.gcs.texts), rig.gcs.texts[-10:]
         await rig.land_and_disarm(120)
-        await rig.finish(life, 30)  # FALLBACK -> IDLE on disarm ends the run
+        await rig.finish(life, 30)  # FALLBACK and on the ground ends the run
     finally:
         await rig.close()
-    assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "FALLBACK", "IDLE"], \
+    assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "FALLBACK"], \
         life.app.result.transitions
     print(f"\nSITL (c) pilot LOITER mid-descent at {h_pilot:.2f} m: released {t_release:.2f} s (wall) after the "
           f"mode showed LOITER; LOITER kept for 10 s (height then {h_after:.2f} m); states {life.states}, "
