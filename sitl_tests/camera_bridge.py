@@ -81,17 +81,18 @@ def sim_state_pose(fields: dict[str, Any], origin_lat_e7: int, origin_lon_e7: in
 class SitlCamera:
     """Camera port over SITL ground truth. `home` is SITL's --home "lat,lon,alt,yaw" (the takeoff point).
 
-    The ground's altitude is `ground_alt_m`, or by default the altitude of the first SIM_STATE: SITL's
-    vehicle starts on the ground and its reference point rests a few centimetres above --home's altitude,
-    at the height from which the simulated rangefinder measures (so camera and rangefinder agree).
+    The ground is at --home's altitude, or with `ground_from_first_pose` at the altitude of the first
+    SIM_STATE (start the bridge with the vehicle on the ground): SITL's vehicle reference point rests a
+    few centimetres above --home's altitude, and the simulated rangefinder measures from there, so with
+    that ground camera and rangefinder agree to the millimetre.
     """
 
     def __init__(self, source: PoseSource, renderer: ImageRenderer, home: str, fps: float = 15.0,
                  pose_rate_hz: float = 50.0, min_height_m: float = 0.05,
-                 clock: Callable[[], float] = time.monotonic, ground_alt_m: float | None = None) -> None:
-        lat, lon, _alt, *_ = (float(x) for x in home.split(","))
+                 clock: Callable[[], float] = time.monotonic, ground_from_first_pose: bool = False) -> None:
+        lat, lon, alt, *_ = (float(x) for x in home.split(","))
         self._origin = (round(lat * 1e7), round(lon * 1e7))
-        self._ground_alt = ground_alt_m
+        self._ground_alt: float | None = None if ground_from_first_pose else alt
         self._source = source
         self._renderer = renderer
         self._period = 1.0 / fps

@@ -178,7 +178,8 @@ class Rig:
         # SITL's body rates are tiny: motion blur (half the render time) is left out, the other effects stay
         renderer = Renderer(lens, World.default(), SensorEffects(motion_blur_exposure_s=0.0)) if with_camera \
             else _NoRenderer()
-        camera = SitlCamera(gcs, renderer, proc.config.home, fps=fps, pose_rate_hz=50.0, min_height_m=0.15)
+        camera = SitlCamera(gcs, renderer, proc.config.home, fps=fps, pose_rate_hz=50.0, min_height_m=0.15,
+                            ground_from_first_pose=True)
         rig = cls(proc, gcs, camera, workdir, cfg, vision_speedup, cruise_speedup)
         camera.set_clock(rig.clock)
         try:
