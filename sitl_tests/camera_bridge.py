@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.ports import FrameSlot
 from companion.types import Frame
 
 MSG_SIM_STATE = 108
@@ -104,8 +105,7 @@ class SitlCamera:
         self._reader: asyncio.Task[None] | None = None
         self._renderer_task: asyncio.Task[None] | None = None
         self._wanted = True
-        self._frame: Frame | None = None
-        self._new = asyncio.Event()
+        self._slot = FrameSlot()
         self._seq = 0
         #: wall time of each rendered frame (ms), for the test's figures
         self.render_ms: list[float] = []
@@ -174,14 +174,10 @@ class SitlCamera:
 
     async def next_frame(self, timeout_s: float) -> Frame | None:
         """The newest frame rendered since the last call, or None after timeout_s."""
-        try:
-            async with asyncio.timeout(timeout_s):
-                await self._new.wait()
-        except TimeoutError:
-            return None
-        self._new.clear()
-        self.frames_served += 1
-        return self._frame
+        frame = await self._slot.next_frame(timeout_s)
+        if frame is not None:
+            self.frames_served += 1
+        return frame
 
     async def _render_loop(self) -> None:
         next_t = self._clock()
@@ -192,9 +188,8 @@ class SitlCamera:
                 image = await asyncio.to_thread(self._renderer.render, pose.position(), pose.roll, pose.pitch,
                                                 pose.yaw, (pose.p, pose.q, pose.r), 1.0, pose.t)
                 self.render_ms.append((time.perf_counter() - t0) * 1000.0)
-                self._frame = Frame(pose.t, np.asarray(image, np.uint8), self._seq)
+                self._slot.put(Frame(pose.t, np.asarray(image, np.uint8), self._seq))
                 self._seq += 1
-                self._new.set()
             next_t += self._period
             while self._clock() < next_t and not self._closed:  # the clock may run slower than the wall's
                 await asyncio.sleep(0.005)
