@@ -218,8 +218,8 @@ class Renderer:
                     cv2.multiply(q, u, dst=q)
                     np.floor(q, out=fl)
                     cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (never 0)
-                    cv2.subtract(Xi, ls, dst=Xi)  # × 2^-L, exactly
-                    cv2.add(X, c0, dst=X)
+                    np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
+                    np.add(X, np.float32(c0), out=X)
                 cv2.remap(atlas.atlas, xy[0][0], xy[1][0], cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
             cv2.multiply(site, det, dst=oc, scale=1.0 / 128.0)
             if sky_chunks[ci]:  # some ray of this chunk may miss the ground
