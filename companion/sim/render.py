@@ -505,6 +505,10 @@ class Renderer:
         """Per packed pixel, the image motion (px) during the exposure; None if it stays under 0.5 px."""
         w_cam = R_BODY_CAM.T @ np.asarray(rates_frd, np.float64) * exposure_s
         fx, fy, fz, _ = self._unit_flows()
+        if "flow_max" not in self._pre:  # per axis, the largest image motion component of a unit rotation
+            self._pre["flow_max"] = np.array([float(np.abs(f).max()) for f in (fx, fy, fz)])
+        if float(np.abs(w_cam) @ self._pre["flow_max"]) < 0.5:
+            return None  # a bound on every pixel's motion: no need to build the flow field
         flow = np.empty_like(fx)
         cv2.addWeighted(fx, float(w_cam[0]), fy, float(w_cam[1]), 0.0, dst=flow)
         cv2.scaleAdd(fz, float(w_cam[2]), flow, dst=flow)
