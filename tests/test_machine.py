@@ -271,3 +271,14 @@ def test_brief_dropouts_with_a_fresh_estimate_do_not_climb() -> None:
         v = fix(t, kf=3, h=1.0) if i % 7 == 6 else nofix(t, kf=3)
         out = m.step(inp(t, h=1.0, vision=v))
         assert out.state is not S.RECOVERY_CLIMB
+
+
+def test_the_apps_step_aware_height_overrides_the_rangefinder() -> None:
+    # over a 0.6 m deck at 1.6 m above the takeoff plane the rangefinder reads 1.0 m: with the app's
+    # held height the descent goes on; from the rangefinder alone it would stop at the hold height
+    m = machine_in(S.DESCEND_MATCH)
+    out = m.step(inp(101.0, h=1.0, height_m=1.6, vision=fix(101.0, kf=3, h=1.6)))
+    assert out.state is S.DESCEND_MATCH
+    m = machine_in(S.DESCEND_MATCH)
+    out = m.step(inp(101.0, h=1.0, vision=fix(101.0, kf=3, h=1.0)))
+    assert out.state is S.HOLD_1M

@@ -38,8 +38,8 @@ from companion.vision.localizer import Localizer
 
 NAME = "lens"
 TITLE = "Failed localisations during landing: fisheye vs pinhole (thesis Fig. 4.2)"
-DEFAULT_TRIALS = 2  # flights per environment
-EVERY = 3  # every 3rd landing frame is re-seen
+DEFAULT_TRIALS = 3  # flights per environment
+EVERY = 1  # every landing frame is re-seen
 LENSES = ("fisheye", "pinhole")
 VIRTUAL_FOV_DEG = {"pinhole": 60.0}
 POST = "companion.experiments.lens:resee"

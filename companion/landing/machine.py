@@ -158,6 +158,9 @@ class Inputs:
     teach_done: bool = False
     command: Command | None = None
     fault: str | None = None
+    #: height above the takeoff plane when the app has a better one than the rangefinder's (steps in
+    #: the ground below held by the EKF height, companion.landing.height); None: from `range`
+    height_m: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,7 +272,9 @@ class LandingMachine:
         v = inp.vehicle
         if v is not None:
             self._ekf_ne = np.array([v.position.north, v.position.east])
-            if inp.range is not None and inp.range.usable:
+            if inp.height_m is not None:
+                self._height = inp.height_m
+            elif inp.range is not None and inp.range.usable:
                 self._height = vertical_height(inp.range.metres, v.attitude.roll, v.attitude.pitch)
         out = Outputs(state=self.state)
         self.fresh_fix = False
