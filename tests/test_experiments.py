@@ -64,9 +64,11 @@ def fake_trial(spec: TrialSpec) -> dict[str, Any]:
     }
     if spec.post:
         res["lens"] = {"fisheye": {"frames": 50, "failed": 2, "keyframes": 30, "failed_pct": 4.0,
-                                   "per_frame": [[5.0, True], [0.5, False]], "record": "x"},
+                                   "per_frame": [[5.0, True], [0.5, False]], "record": "x",
+                                   "displaced": {"0.5": [10, 1], "1": [10, 2]}},
                        "pinhole": {"frames": 50, "failed": 20, "keyframes": 30, "failed_pct": 40.0,
-                                   "per_frame": [[5.0, True], [0.5, False]], "record": "y"}}
+                                   "per_frame": [[5.0, True], [0.5, False]], "record": "y",
+                                   "displaced": {"0.5": [10, 5], "1": [10, 9]}}}
     return res
 
 
@@ -198,6 +200,7 @@ def test_analyses_compute_the_tables_and_targets(tmp_path: Path, fake_results: d
     assert len(res["lens"]) == 2 * len(ENVIRONMENTS)
     assert ln.summary["fisheye_better_everywhere"]
     assert ln.rows[0][3] == pytest.approx(4.0) and ln.rows[0][4] == pytest.approx(40.0)
+    assert ln.rows[0][7:] == pytest.approx([10.0, 50.0, 20.0, 90.0])  # pushed 0.5 h, then 1 h
     sc = scene_change.analyse(res["scene-change"], tmp_path / "scene")
     assert sc.summary["target_met"]
     assert sc.summary["cases"]["short-med"]["drawn_toward_van"] == 2
@@ -351,5 +354,9 @@ def test_resee_flight_fisheye_keeps_overlap_where_the_pinhole_loses_it(tmp_path:
     assert [ok for _, ok in pin["per_frame"]][:2] == [True, True]
     assert pin["per_frame"][2][1] is False  # 1.5 m off at 1.2 m: outside the pinhole's view
     assert fish["failed_pct"] == 0.0 and pin["failed_pct"] == pytest.approx(100 / 3, abs=0.1)
+    # the first landing frame (4 m) also seen pushed 2 m and 4 m sideways: the fisheye still overlaps
+    # its 4 m keyframe, the pinhole (±2.3 m of ground at 4 m) not at 4 m off
+    assert fish["displaced"] == {"0.5": [1, 0], "1": [1, 0]}
+    assert pin["displaced"]["1"] == [1, 1]
     recorded = [json.loads(x) for x in (Path(pin["record"]) / "frames.jsonl").read_text().splitlines()]
     assert "nofix" in recorded[2] and "fix" in recorded[0]

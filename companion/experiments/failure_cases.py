@@ -2,8 +2,10 @@
 
 * height-step — a sudden change of ground height: a 0.6 m raised deck (3 × 3 m) whose edge is 0.3 m from
   the takeoff point, on the side of the takeoff climb, so keyframes and landing frames see two ground
-  levels and the rangefinder jumps between them. Mitigation: the innovation gate on visual fixes
-  (safety.gate_sigma 4 σ; off: 100 σ).
+  levels and the rangefinder jumps between them. Mitigation: the step-aware height above the takeoff
+  plane (companion.landing.height: over the deck the rangefinder disagrees with the EKF height, which
+  then holds the height, so keyframes keep their true heights and the takeoff ladder stays chained;
+  off: rangefinder.step_m 100 m, i.e. the raw rangefinder, as in the thesis).
 * aggressive-takeoff — roll/pitch rocked by ±8° at 5 Hz (body rates up to 250–330 °/s) in bursts of
   0.75 s every 1.5 s through the climb, under a 20 ms exposure (overcast light), so frames taken in a
   burst are blurred. (With the renderer's default 4 ms exposure, blur only breaks matching above about
@@ -11,7 +13,7 @@
   (teach.max_body_rate_dps, teach.max_tilt_deg at their defaults; off: 1000 °/s, 60°).
 * large-scene-change — three vans 4 ft from the takeoff point (behind and on both sides of the climb)
   all driven out to 16 ft (still in view: the thesis' short-med case, three times over). Mitigations: ambiguity rejection in the fit (vision.ambiguity_ratio 0.7; off: 1.0),
-  the innovation gate (as above) and the recovery climb (safety.recovery_max_attempts 3; off: 0).
+  the innovation gate on visual fixes (safety.gate_sigma 4 σ; off: 100 σ) and the recovery climb (safety.recovery_max_attempts 3; off: 0).
 
 On and off fly the same seeds, so each pair differs only in the mitigation. Packaged assets only.
 """
@@ -37,8 +39,8 @@ DEFAULT_TRIALS = 3  # per case and arm
 CASES: dict[str, dict[str, Any]] = {
     "height-step": {
         "what": "0.6 m raised deck beside the takeoff point",
-        "mitigation": "innovation gate on visual fixes",
-        "off": {"safety": {"gate_sigma": 100.0}},
+        "mitigation": "step-aware height (rangefinder held by the EKF height over the deck)",
+        "off": {"rangefinder": {"step_m": 100.0}},
     },
     "aggressive-takeoff": {
         "what": "±8° roll/pitch wobble at 5 Hz in bursts during the climb, 20 ms exposure (blurred frames)",

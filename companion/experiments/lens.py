@@ -9,6 +9,12 @@ from the same takeoff), and every requested landing frame is localised exactly a
 view (its own field of view is 68° × 57°) instead of the fisheye's 120°, so its pixels are not wasted.
 The re-seen flight is written as a normal flight record, so `companion replay DIR` reruns it
 (with `--keep` the frames stay on disk).
+
+The thesis explains the fisheye's advantage by its field of view: pushed off course by wind near the
+ground, or starting the landing far off, it still overlaps the takeoff views. Landings flown well by the
+fisheye app rarely leave the pinhole's view, so every DISPLACE_EVERY-th landing frame is also seen
+displaced sideways by half and by one height (seeded directions, the same poses for both lenses; the
+prediction moves with the displacement, as the EKF would follow a gust).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from companion.config import VisionConfig
 from companion.experiments import environments
 from companion.experiments.data import ENVIRONMENTS, data_dir
 from companion.experiments.runner import LANDING_STATES, Report, TrialSpec, by_group, fmt
+from companion.geometry import rot_2d
 from companion.sim.harness import Fault, Scenario, build_world, sensor_effects
 from companion.sim.render import Renderer
 from companion.sim.vehicle import VehicleParams
@@ -43,6 +50,10 @@ EVERY = 1  # every landing frame is re-seen
 LENSES = ("fisheye", "pinhole")
 VIRTUAL_FOV_DEG = {"pinhole": 60.0}
 POST = "companion.experiments.lens:resee"
+#: "pushed off course": every DISPLACE_EVERY-th landing frame is also seen displaced sideways by these
+#: fractions of the height (seeded directions; the same poses for both lenses)
+DISPLACE_EVERY = 4
+DISPLACE_FRACTIONS = (0.5, 1.0)
 HEIGHT_BINS = (0.0, 1.0, 2.0, 4.0, 6.0, 13.0)
 
 
@@ -115,6 +126,10 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
             rates.append(((a[0] - b[0]) / dt, (a[1] - b[1]) / dt, math.remainder(a[2] - b[2], 2 * math.pi) / dt))
         else:
             rates.append((0.0, 0.0, 0.0))
+    kf_yaw = {kf.info.index: kf.info.yaw for kf in kfs}
+    drng = np.random.default_rng([sc.seed, 0xD15])
+    displaced = {k: [(frac, float(drng.uniform(-math.pi, math.pi))) for frac in DISPLACE_FRACTIONS]
+                 for k in range(0, len(landing), DISPLACE_EVERY)}
     out: dict[str, Any] = {}
     for lens in lenses:
         cam = load_camera(lens)
@@ -144,6 +159,7 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
         store.set_meta("complete", "1")
         store.close()
         rows: list[tuple[float, bool]] = []
+        moved: dict[str, list[int]] = {f"{frac:g}": [0, 0] for frac in DISPLACE_FRACTIONS}  # tried, failed
         with (rdir / "frames.jsonl").open("w", encoding="utf-8") as fh:
             for k in range(0, len(landing), max(1, every)):
                 r = landing[k]
@@ -166,6 +182,17 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
                 else:
                     rec["nofix"] = {"kf": res.keyframe, "reason": res.reason.name}
                 fh.write(json.dumps(rec) + "\n")
+                for frac, phi in displaced.get(k, []):
+                    h = float(r["truth"][2])
+                    d = frac * h * np.array([math.cos(phi), math.sin(phi)])
+                    tr = [float(r["truth"][0]) + d[0], float(r["truth"][1]) + d[1], h]
+                    img = renderer.render(pose(tr), att.roll, att.pitch, att.yaw - bias, body_rates=rates[k],
+                                          t=float(r.get("sim_t", a["t"])))
+                    dpred = [None if p is None else _moved(p, rot_2d(-kf_yaw.get(i, 0.0)) @ d)
+                             for p, i in zip(pred, a["kfs"], strict=True)]
+                    res = locate_in_order(loc, Frame(att.t, img, 0), att, float(a["h"]), a["kfs"], dpred, feats)
+                    moved[f"{frac:g}"][0] += 1
+                    moved[f"{frac:g}"][1] += not isinstance(res, Fix)
         (rdir / "meta.json").write_text(json.dumps({"camera": lens, "calibration_hash": chash,
                                                     "store": "teach.sqlite", "vision": vcfg.model_dump()}, indent=2))
         if not keep_frames:
@@ -174,15 +201,29 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
         failed = sum(not ok for _, ok in rows)
         out[lens] = {"frames": len(rows), "failed": failed, "keyframes": len(feats),
                      "failed_pct": round(100.0 * failed / len(rows), 2) if rows else None,
-                     "per_frame": [[round(h, 2), ok] for h, ok in rows], "record": str(rdir)}
+                     "per_frame": [[round(h, 2), ok] for h, ok in rows], "record": str(rdir), "displaced": moved}
     return out
+
+
+def _moved(pred: tuple[float, float], d: np.ndarray) -> tuple[float, float]:
+    """A predicted fix (dx, dy) moved by a displacement d in keyframe axes."""
+    return (pred[0] + float(d[0]), pred[1] + float(d[1]))
+
+
+def _displaced_pct(rs: list[dict[str, Any]], lens: str, frac: float) -> float:
+    tried = failed = 0
+    for r in rs:
+        t, f = r["lens"][lens].get("displaced", {}).get(f"{frac:g}", (0, 0))
+        tried, failed = tried + t, failed + f
+    return 100.0 * failed / tried if tried else math.nan
 
 
 def analyse(results: list[dict[str, Any]], out: Path) -> Report:
     seen = [r for r in results if isinstance(r.get("lens"), dict)]
     groups = by_group(seen)
     cols = ["environment", "flights", "frames per lens", "fisheye failed %", "pinhole failed %",
-            "fisheye in flight NoFix %", "fisheye < pinhole"]
+            "fisheye in flight NoFix %", "fisheye < pinhole",
+            *(f"{lens} failed %, pushed {frac:g} h" for frac in DISPLACE_FRACTIONS for lens in LENSES)]
     rows: list[list[Any]] = []
     summary: dict[str, Any] = {"environments": {}}
     for env in ENVIRONMENTS:
@@ -197,10 +238,14 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
         att = sum(r.get("landing_attempts") or 0 for r in rs)
         nof = sum(r.get("landing_nofix") or 0 for r in rs)
         better = bool(rs) and pct["fisheye"] < pct["pinhole"]
+        moved = {(lens, frac): _displaced_pct(rs, lens, frac) for frac in DISPLACE_FRACTIONS for lens in LENSES}
         rows.append([env.thesis_name, len(rs), n, pct["fisheye"], pct["pinhole"],
-                     100.0 * nof / att if att else math.nan, better])
+                     100.0 * nof / att if att else math.nan, better,
+                     *(moved[(lens, frac)] for frac in DISPLACE_FRACTIONS for lens in LENSES)])
         summary["environments"][env.key] = {"flights": len(rs), "fisheye_failed_pct": pct["fisheye"],
-                                            "pinhole_failed_pct": pct["pinhole"], "fisheye_better": better}
+                                            "pinhole_failed_pct": pct["pinhole"], "fisheye_better": better,
+                                            "displaced_failed_pct": {f"{lens}@{frac:g}h": v
+                                                                     for (lens, frac), v in moved.items()}}
     summary["fisheye_better_everywhere"] = all(v["fisheye_better"] for v in summary["environments"].values())
     tcols = ["environment", "trial", "seed", "lens", "keyframes", "frames", "failed", "failed %", "record"]
     trows = [[r["group"], r["index"], r.get("seed"), lens, r["lens"][lens]["keyframes"], r["lens"][lens]["frames"],
@@ -213,6 +258,10 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
              "(no consensus, too few features or matches, ambiguous). 'In flight' is the fisheye app's own NoFix share "
              "during the landing.",
              f"Fisheye below pinhole in every environment: {'yes' if summary['fisheye_better_everywhere'] else 'NO'}.",
+             f"'Pushed' columns: every {DISPLACE_EVERY}th landing frame seen again displaced sideways by "
+             + " and by ".join(f"{frac:g}" for frac in DISPLACE_FRACTIONS) + " × its height in a seeded direction "
+             "(the same poses for both lenses, the prediction moved with it): the thesis' case of a gust pushing the "
+             "vehicle off course near the ground.",
              f"Every re-seen flight is a flight record: `companion replay {example}` reruns it "
              "(after `companion experiment lens --keep`, which keeps the frames)."]
     thesis = ("Fig. 4.2 of the thesis (bar chart, values not given in the text): the percentage of bad position "
