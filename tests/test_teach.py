@@ -81,6 +81,33 @@ def test_store_round_trip_and_resume(tmp_path: Path) -> None:
     assert s2.load()[2].info.anchor_n == 0.5
 
 
+def test_store_updates_anchors_in_one_transaction_or_not_at_all(tmp_path: Path) -> None:
+    p = tmp_path / "teach.sqlite"
+    s = KeyframeStore.create(p, "cal1", "flight1")
+    for i in range(3):
+        s.add(_kf(i, 0.25 + i))
+    s.update_anchors([(0, 0.0, 0.0, True), (1, 0.1, 0.2, True), (2, 0.3, -0.4, False)])
+    kfs = s.load()  # checksums still hold
+    assert [(k.info.anchor_n, k.info.anchor_e, k.info.chained) for k in kfs] == \
+        [(0.0, 0.0, True), (0.1, 0.2, True), (0.3, -0.4, False)]
+    assert np.array_equal(kfs[1].image, _kf(1, 1.25).image)
+    # an unknown keyframe (or a non-finite offset) refuses the whole batch: nothing changes
+    with pytest.raises(StoreError, match="keyframe 7 not in the store"):
+        s.update_anchors([(1, 9.0, 9.0, True), (7, 0.0, 0.0, True)])
+    with pytest.raises(StoreError, match="non-finite"):
+        s.update_anchors([(1, float("nan"), 0.0, True)])
+    assert s.load()[1].info.anchor_n == 0.1
+    s.close()
+    conn = sqlite3.connect(p)  # a corrupt row is not silently re-hashed
+    blob = bytearray(conn.execute("SELECT px FROM keyframes WHERE idx = 2").fetchone()[0])
+    blob[0] ^= 0xFF
+    conn.execute("UPDATE keyframes SET px = ? WHERE idx = 2", (bytes(blob),))
+    conn.commit()
+    conn.close()
+    with pytest.raises(StoreError, match="checksum"):
+        KeyframeStore.open(p, "cal1").update_anchor(2, 0.0, 0.0, True)
+
+
 def test_store_refuses_foreign_calibration(tmp_path: Path) -> None:
     p = tmp_path / "t.sqlite"
     KeyframeStore.create(p, "cal1", "f").close()

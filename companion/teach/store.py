@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sqlite3
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -143,11 +144,37 @@ class KeyframeStore:
 
     def update_anchor(self, index: int, anchor_n: float, anchor_e: float, chained: bool) -> None:
         """Record a keyframe's chained offset from the ground anchor (recomputes its checksum)."""
-        kfs = {k.info.index: k for k in self.load()}
-        if index not in kfs:
-            raise StoreError(f"keyframe {index} not in the store")
-        k = kfs[index]
-        self.add(replace(k, info=replace(k.info, anchor_n=anchor_n, anchor_e=anchor_e, chained=chained)))
+        self.update_anchors([(index, anchor_n, anchor_e, chained)])
+
+    def update_anchors(self, anchors: list[tuple[int, float, float, bool]]) -> None:
+        """Record chained offsets (index, north, east, chained) of several keyframes in one transaction.
+
+        Only the metadata changes: the stored blobs are checked and re-hashed, not decoded."""
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            for index, anchor_n, anchor_e, chained in anchors:
+                if not (math.isfinite(anchor_n) and math.isfinite(anchor_e)):
+                    raise StoreError(f"keyframe {index}: non-finite anchor offset")
+                row = self._conn.execute("SELECT info, image, px, rays, ground, desc, checksum FROM keyframes"
+                                         " WHERE idx = ?", (index,)).fetchone()
+                if row is None:
+                    raise StoreError(f"keyframe {index} not in the store")
+                info_json, *blobs_raw, checksum = row
+                blobs = [bytes(b) for b in blobs_raw]
+                if _checksum(info_json, blobs) != checksum:
+                    raise StoreError(f"{self.path}: keyframe {index}: checksum mismatch (corrupt store)")
+                try:
+                    d = json.loads(info_json)
+                except ValueError as e:
+                    raise StoreError(f"{self.path}: keyframe {index}: bad metadata ({e})") from None
+                d.update(anchor_n=float(anchor_n), anchor_e=float(anchor_e), chained=bool(chained))
+                new_json = json.dumps(d, sort_keys=True)
+                self._conn.execute("UPDATE keyframes SET info = ?, checksum = ? WHERE idx = ?",
+                                   (new_json, _checksum(new_json, blobs), index))
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+        self._conn.execute("COMMIT")
 
     def load(self) -> list[StoredKeyframe]:
         """All keyframes, validated, sorted by height. Raises StoreError on any inconsistency."""
