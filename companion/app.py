@@ -24,6 +24,7 @@ import cv2
 
 from companion.config import Config, RecordConfig
 from companion.geometry import vertical_height
+from companion.landing.height import ground_height_from_config
 from companion.landing.machine import ACTIVE, Action, Command, Inputs, LandingMachine, LandingState, Outputs
 from companion.ports import Camera, CompanionError, FrameSlot, FrameSource, Rangefinder, Vehicle, VehicleError
 from companion.teach.session import TeachSession, load_summary
@@ -143,6 +144,8 @@ class App:
         self.machine = LandingMachine(cfg)
         self.result = RunResult()
         self.range: Range | None = None
+        #: height above the takeoff plane, held by the EKF height where the ground below steps
+        self.ground = ground_height_from_config(cfg.rangefinder)
         self.features: dict[int, GroundFeatures] = {}
         self.teach: TeachSession | None = None
         self.store: KeyframeStore | None = None
@@ -160,6 +163,9 @@ class App:
         self._attempt: dict[str, Any] = {}
         self._startup_warning: str | None = None
         self._t0: float | None = None
+        #: a restart mid-landing: START is offered to the machine until it has left IDLE and seen it
+        self._resume_start = False
+        self._chain_task: asyncio.Task[None] | None = None
 
     # ---- lifecycle ------------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -184,6 +190,11 @@ class App:
         except* asyncio.CancelledError:
             pass
         finally:
+            if self._chain_pending():
+                log.info("waiting for the teach chain before closing the store")
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(120.0):
+                    await self._chain_settled()
             if self._records:
                 self._records.close()
             if self.store:
@@ -232,7 +243,7 @@ class App:
         self.store, self.features = store, feats
         self.machine.set_teach(summary)
         if store.meta("landing_active") == "1":
-            self.commands.put_nowait(Command.START)
+            self._resume_start = True
         log.info("resumed %d keyframes from %s", len(feats), self.store_path)
 
     async def _ground_link_task(self) -> None:
@@ -261,7 +272,7 @@ class App:
 
     def _clear_teach(self) -> None:
         """Forget the stored teach, but never while the app has (or is about to have) control."""
-        if self.machine.state in ACTIVE or self.machine.state is LandingState.ASCEND_RECORD:
+        if self.machine.state in ACTIVE or self.machine.state is LandingState.ASCEND_RECORD or self._chain_pending():
             log.warning("clear-teach refused in %s", self.machine.state.value)
             return
         if self.store is not None:
@@ -289,6 +300,8 @@ class App:
                                     (LandingState.IDLE, LandingState.ASCEND_RECORD))
             frame = await self.frames.next_frame(timeout_s=max(3 * period, 0.2))
             await asyncio.sleep(0)  # let the readers store what arrived with this frame
+            if self._chain_pending() and self.machine.state in ACTIVE:
+                await self._wait_for_chain()  # the machine waits: it would fly on the unchained teach
             now = self.clock()
             if self._t0 is None:
                 self._t0 = now
@@ -298,6 +311,10 @@ class App:
             cmd = None
             with contextlib.suppress(asyncio.QueueEmpty):
                 cmd = self.commands.get_nowait()
+            state_before = self.machine.state
+            if self._resume_start and cmd is None:
+                # IDLE ignores commands: keep START offered until the machine (PASSIVE or later) has seen it
+                cmd = Command.START
             vision: Fix | NoFix | None = None
             vision_ne: tuple[float, float] | None = None
             t_vis = 0.0
@@ -312,11 +329,22 @@ class App:
                 log.exception("pipeline error")
                 self._fault = f"{type(e).__name__}: {e}"
             inp = Inputs(now=now, vehicle=vs, range=self.range, frame_t=last_frame_t, vision=vision,
-                         vision_ekf_ne=vision_ne, teach_done=self._teach_done, command=cmd, fault=self._fault)
+                         vision_ekf_ne=vision_ne, teach_done=self._teach_done, command=cmd, fault=self._fault,
+                         height_m=None if vs is None else self._height(vs))
             out = self.machine.step(inp)
+            if state_before is not LandingState.IDLE:
+                self._resume_start = False
             self._teach_done = False
             self._fault = None
             await self._carry_out(out)
+            tr = out.transition
+            if tr is not None and tr.next is LandingState.ASCEND_RECORD and frame is not None and \
+                    frame.image is not None and vs is not None:
+                try:  # armed, still on the ground: the store and the takeoff point now, this frame the anchor
+                    await self._begin_teach(frame, vs)
+                    await self._teach_step(frame, vs)
+                except CompanionError as e:
+                    self._fault = f"{type(e).__name__}: {e}"
             self._record(frame, vs, vision, out, t_vis)
             if self.watchdog is not None and (out.setpoint is not None or self.machine.state not in ACTIVE):
                 self.watchdog()
@@ -333,19 +361,30 @@ class App:
             (st is LandingState.IDLE and any(h.prev in (LandingState.LANDED, LandingState.FALLBACK)
                                             for h in self.machine.history))
 
+    async def _begin_teach(self, frame: Frame, vs: VehicleState) -> None:
+        """A new teach pass: the store is created and the takeoff point taken at arming, on the ground."""
+        await self._chain_settled()
+        if self.store is not None:  # the teach of an earlier flight
+            self.store.close()
+            self.store, self.features = None, {}
+        flight = f"{frame.t:.3f}"
+        self.store = await asyncio.to_thread(KeyframeStore.create, self.store_path, self.calibration_hash, flight)
+        self.teach = TeachSession(self.cfg, self.localizer, self.store)
+        self.teach.set_ground(vs.position.north, vs.position.east)
+        r = self.range
+        if r is not None and r.usable:  # the takeoff plane is the ground the vehicle stands on
+            self.ground.anchor(vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch), vs.position.down)
+
     async def _teach_step(self, frame: Frame, vs: VehicleState) -> None:
         st = self.machine.state
         if st is not LandingState.ASCEND_RECORD:
             return
-        if self.teach is None:
-            if self.store is not None:  # the teach of an earlier flight
-                self.store.close()
-                self.store, self.features = None, {}
-            flight = f"{frame.t:.3f}"
-            self.store = await asyncio.to_thread(KeyframeStore.create, self.store_path, self.calibration_hash, flight)
-            self.teach = TeachSession(self.cfg, self.localizer, self.store)
-            self.teach.set_ground(vs.position.north, vs.position.east)
+        if self.teach is None:  # normally begun at arming already
+            await self._begin_teach(frame, vs)
         teach = self.teach
+        assert teach is not None
+        if self._chain_task is not None:  # the climb is over; the chain is being computed
+            return
         h = self._height(vs)
         if h is None:
             return
@@ -356,20 +395,80 @@ class App:
         climb_over = teach.count >= 5 and h > 2.0 and abs(vs.velocity.down) < 0.1 and \
             (vs.mode is not FlightMode.AUTO or teach.policy.done)
         if teach.policy.done or climb_over:
-            summary = await asyncio.to_thread(teach.finish)
-            assert self.store is not None
-            _, self.features = await asyncio.to_thread(load_summary, self.store)
+            # The chain registration (finish) takes tens of seconds: it runs in the background while the
+            # loop goes on. Until it is done the machine holds the unchained keyframes, enough for PASSIVE;
+            # a landing that starts before it is done waits for it with the vehicle held (_wait_for_chain).
+            summary, self.features = await asyncio.to_thread(teach.provisional)
             self.machine.set_teach(summary)
             self._teach_done = True
-            ok = sum(1 for lk in teach.links if lk.ok)
-            await self._say(Severity.INFO, f"PL teach done: {teach.count} keyframes, {ok}/{len(teach.links)} chained, "
-                                           f"learnability {summary.learnability:.2f}")
+            self._chain_task = asyncio.get_running_loop().create_task(self._finish_teach(teach), name="teach-chain")
+
+    async def _finish_teach(self, teach: TeachSession) -> None:
+        store = self.store
+        assert store is not None
+        try:
+            summary = await asyncio.to_thread(teach.finish)
+            _, feats = await asyncio.to_thread(load_summary, store)
+        except (CompanionError, ValueError) as e:
+            log.error("teach chain failed: %s", e)
+            if self.teach is teach:
+                self.features = {}
+                self.machine.set_teach(None)
+            await self._say(Severity.ERROR, f"PL teach failed: {e}")
+            return
+        if self.teach is not teach:  # cleared meanwhile
+            return
+        self.features = feats
+        self.machine.set_teach(summary)
+        ok = sum(1 for lk in teach.links if lk.ok)
+        await self._say(Severity.INFO, f"PL teach done: {teach.count} keyframes, {ok}/{len(teach.links)} chained, "
+                                       f"learnability {summary.learnability:.2f}")
+        if summary.learnability < self.cfg.teach.learnability_min:
+            await self._say(Severity.WARNING, f"PL home hard to learn (score {summary.learnability:.2f}): "
+                                              "precision landing may fail")
+
+    def _chain_pending(self) -> bool:
+        return self._chain_task is not None and not self._chain_task.done()
+
+    async def _chain_settled(self) -> None:
+        """Wait for a chain still being computed (its thread uses the store), then forget the task."""
+        task, self._chain_task = self._chain_task, None
+        if task is not None:
+            with contextlib.suppress(Exception):
+                await task
+
+    async def _wait_for_chain(self) -> None:
+        """A landing began before the teach chain is done: hold the vehicle (zero velocity) until it is.
+
+        The frame in hand waits with the loop, so in lockstep simulation no simulated time passes
+        (the result does not depend on how fast the chain was computed). The hold is re-sent and the
+        watchdog kept alive meanwhile; a pilot taking over ends the wait (the machine then sees it)."""
+        task = self._chain_task
+        assert task is not None
+        await self._say(Severity.WARNING, "PL waiting for the teach chain: holding")
+        while not task.done():
+            vs = self.vehicle.state()
+            if vs is None or not vs.armed or vs.mode is not FlightMode.GUIDED:
+                return
+            try:
+                await self._timed(self.vehicle.send_velocity(0.0, 0.0, 0.0, 0.0),
+                                  self.cfg.vehicle.command_timeout_s, "setpoint")
+            except CompanionError as e:
+                log.warning("hold while waiting for the teach chain: %s", e)
+                return
+            if self.watchdog is not None:
+                self.watchdog()
+            await asyncio.wait({task}, timeout=0.2)
+        await self._say(Severity.INFO, "PL teach chain ready: landing goes on")
 
     def _height(self, vs: VehicleState) -> float | None:
+        """Height above the takeoff plane (None while the rangefinder has no valid reading)."""
         r = self.range
-        if r is None or not r.usable:
+        raw = vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch) if r is not None and r.usable else None
+        reading = self.ground.update(vs.t, raw, vs.position.down)
+        if raw is None or reading is None:
             return None
-        return vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch)
+        return reading.height_m
 
     async def _vision_step(self, frame: Frame, vs: VehicleState) -> tuple[Fix | NoFix | None, float]:
         req = self.machine.vision_request()

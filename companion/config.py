@@ -86,12 +86,14 @@ class TeachConfig(Section):
 class ControlConfig(Section):
     """PI position control and descent profile (thesis §3.5)."""
 
-    kp: float = P(1.6, "proportional gain: velocity per metre of position error", "1/s", ge=0.0, le=10.0)
-    ki: float = P(0.4, "integral gain", "1/s²", ge=0.0, le=5.0)
+    kp: float = P(1.0, "proportional gain: velocity per metre of position error", "1/s", ge=0.0, le=10.0)
+    ki: float = P(0.25, "integral gain", "1/s²", ge=0.0, le=5.0)
     integral_limit_m_s: float = P(0.3, "anti-windup bound of the integral term", "m/s", ge=0.0, le=5.0)
     integral_zone_m: float = P(0.3, "the integral only accumulates while the error is below this (no windup on the approach)", "m", gt=0.0, le=10.0)
     disturbance_gain: float = P(0.6, "fraction of the autopilot's measured velocity-tracking error (gusts) fed back against it (0 disables)", "", ge=0.0, le=0.9)
     disturbance_tau_s: float = P(0.4, "low-pass time constant of that velocity-tracking error estimate", "s", gt=0.05, le=5.0)
+    response_delay_s: float = P(0.3, "the autopilot's velocity response to a setpoint, as the disturbance estimate expects it: dead time", "s", ge=0.0, le=2.0)
+    response_tau_s: float = P(0.45, "the autopilot's velocity response as the disturbance estimate expects it: first-order time constant after that dead time (ArduCopter GUIDED, default tuning)", "s", ge=0.0, le=5.0)
     max_speed_m_s: float = P(2.0, "largest horizontal speed command", "m/s", gt=0.0, le=15.0)
     max_speed_per_m: float = P(0.4, "horizontal speed limit per metre of height (slower near the ground)", "1/s", gt=0.0, le=5.0)
     min_speed_limit_m_s: float = P(0.3, "horizontal speed limit never goes below this", "m/s", gt=0.0, le=5.0)

@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from companion.app import App, RunResult
-from companion.config import CameraConfig, Config, ControlConfig, RangefinderConfig, VehicleConfig
+from companion.config import CameraConfig, Config, RangefinderConfig, VehicleConfig
 from companion.io.mavlink_rangefinder import MavlinkRangefinder
 from companion.io.mavsdk_vehicle import MavsdkVehicle
 from companion.sim.render import Renderer, SensorEffects
@@ -105,19 +105,11 @@ class Weather:
         return math.hypot(self.drift_north_m, self.drift_east_m)
 
 
-#: Position-loop gains for ArduCopter. Its GUIDED velocity response lags ~0.3 s dead time plus ~0.5 s rise
-#: (jerk-limited shaping PSC_JERK_NE 5 m/s³, WP_ACC 2.5 m/s², then the attitude loop); ControlConfig's
-#: defaults (kp 1.6, ki 0.4), tuned on the built-in simulator's faster velocity loop, limit-cycle on it
-#: (0.15-0.2 m circles at the 1 m hold, which never aligns: LANDING_TIMEOUT). Measured in SITL.
-ARDUCOPTER_GAINS = {"kp": 0.8, "ki": 0.2}
-
-
 def landing_config(url: str, fps: float) -> Config:
-    """The app's configuration for SITL: defaults, plus the link, DISTANCE_SENSOR, the camera rate and
-    the position-loop gains for ArduCopter."""
+    """The app's configuration for SITL: defaults (the control gains too, the same as on the built-in
+    simulator), plus the link, DISTANCE_SENSOR and the camera rate."""
     return Config(vehicle=VehicleConfig(url=url, connect_timeout_s=60.0, command_timeout_s=3.0),
-                  rangefinder=RangefinderConfig(kind="mavlink"), camera=CameraConfig(fps=fps),
-                  control=ControlConfig(**ARDUCOPTER_GAINS))
+                  rangefinder=RangefinderConfig(kind="mavlink"), camera=CameraConfig(fps=fps))
 
 
 @dataclass

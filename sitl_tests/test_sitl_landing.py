@@ -51,12 +51,12 @@ def transition(life: Life, to: str) -> dict[str, Any]:
 
 
 async def start_with_mission(rig: Rig) -> Life:
-    """Upload the mission, then start the companion (it reads the mission when it connects: MavsdkVehicle
-    does not notice a mission uploaded later by another ground station, see the SITL notes)."""
-    await rig.upload_mission()
+    """Start the companion, then upload the mission from the test's ground station: the companion must
+    notice the mission uploaded after it connected (MISSION_CURRENT's total changes) and know its RTL item."""
     life = await rig.start_companion()
-    assert life.vehicle.mission_commands.get(RTL_SEQ) == 20 or await _mission_known(life), \
-        f"the companion does not know the mission's RTL item: {life.vehicle.mission_commands}"
+    await rig.upload_mission()
+    assert await _mission_known(life), f"the companion does not know the mission's RTL item: " \
+                                       f"{life.vehicle.mission_commands}"
     return life
 
 
@@ -108,8 +108,10 @@ async def test_takeoff_records_keyframes(sitl: Callable[..., SitlProcess], tmp_p
                         "10 keyframes stored")
         assert life.state == "ASCEND_RECORD" and not store_complete(rig.store_path)
         await rig.until(lambda: life.state != "ASCEND_RECORD", 240, "the teach finished")
-        assert store_complete(rig.store_path)
         assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
+        # the chain registration runs beside the control loop: the store is complete once it is done
+        t_chain = await rig.until(lambda: store_complete(rig.store_path), 120, "the teach chain done")
+        assert life.state == "PASSIVE"
         assert transition(life, "PASSIVE")["event"] == "TEACH_DONE"
 
         kfs = store_keyframes(rig.store_path)
@@ -118,13 +120,14 @@ async def test_takeoff_records_keyframes(sitl: Callable[..., SitlProcess], tmp_p
         assert len(kfs) >= 30, heights
         assert len(fine) >= 12, heights
         assert heights == sorted(heights)
-        assert heights[0] <= 0.7 and heights[-1] >= 7.2, heights  # the anchor: the first frame above 0.2 m
+        assert heights[0] <= 0.3 and heights[-1] >= 7.2, heights  # the anchor: the frame at arming, on the ground
         assert all(k.descriptors.shape[0] >= 30 for k in kfs)
         # no drift yet: the anchor (first keyframe) is where the vehicle took off
         anchor = kfs[0].info
         assert rig.takeoff_truth is not None
         assert math.hypot(anchor.north - rig.takeoff_truth[0], anchor.east - rig.takeoff_truth[1]) < 0.3
-        assert any(t.startswith("PL teach done") for t in rig.gcs.texts), rig.gcs.texts[-10:]
+        await rig.until(lambda: any(t.startswith("PL teach done") for t in rig.gcs.texts), 10,
+                        "'PL teach done' at the ground station")
 
         await rig.land_and_disarm(120)
         await rig.until(lambda: life.state == "IDLE", 10, "the app back in IDLE after disarming")
@@ -134,7 +137,8 @@ async def test_takeoff_records_keyframes(sitl: Callable[..., SitlProcess], tmp_p
     finally:
         await rig.close()
     print(f"\nSITL (a) teach: {len(kfs)} keyframes ({len(fine)} at or below 2 m), "
-          f"heights {heights[0]:.2f}..{heights[-1]:.2f} m, wall {time.monotonic() - t_wall:.0f} s")
+          f"heights {heights[0]:.2f}..{heights[-1]:.2f} m, chain done {t_chain:.0f} s (wall) after PASSIVE, "
+          f"wall {time.monotonic() - t_wall:.0f} s")
 
 
 # ---------------------------------------------------------------------------------------------------- (b)

@@ -101,3 +101,21 @@ def test_corrupt_store_after_restart_falls_back_to_autopilot_landing(tmp_path: P
     assert tr and tr[0]["event"] == "NO_TEACH_AT_HOME", r["transitions"]
     assert r["modes"][-1] == "LAND"
     assert r["landing_error_m"] is not None
+
+
+def test_a_deck_beside_the_takeoff_point_keeps_the_ladder_chained(tmp_path: Path) -> None:
+    # the thesis' first failure case: the climb passes over a 0.6 m deck, the rangefinder jumps; the
+    # step-aware height keeps every keyframe's true height, so the ladder chains and the landing works
+    import re
+    from dataclasses import replace
+
+    from companion.experiments.failure_cases import case_setup
+
+    sc, world = case_setup("height-step", 5000)
+    wp = tmp_path / "world.toml"
+    wp.write_text(world, encoding="utf-8")
+    res = run_trial(replace(sc, world=str(wp)), out_dir=tmp_path / "deck", report=False, baseline=False)
+    assert res["states"] == NOMINAL
+    assert res["landing_error_m"] < 0.3
+    m = next(re.search(r"(\d+)/(\d+) chained", t) for t in res["gcs"] if "chained" in t)
+    assert m is not None and m.group(1) == m.group(2)

@@ -66,6 +66,8 @@ class FakeArduCopter:
     acks: dict[int, int | None] = field(default_factory=dict)
     mission: list[int] = field(default_factory=list)  # MAV_CMD of each item, seq 0 = home
     mission_current: int = 0
+    #: MISSION_REQUEST_LIST is answered this late, with the mission as it was when asked
+    mission_list_delay_s: float = 0.0
     received: list[Received] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -74,6 +76,8 @@ class FakeArduCopter:
         self._conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}", source_system=1,
                                                 source_component=1, dialect="ardupilotmega")
         self._t0 = time.monotonic()
+        self._deferred: list[tuple[float, list[int], Any]] = []
+        self._serving: list[int] = []
         self._thread = threading.Thread(target=self._run, name="fake-arducopter", daemon=True)
 
     def start(self) -> FakeArduCopter:
@@ -104,7 +108,8 @@ class FakeArduCopter:
         m.attitude_send(self._ms(), *self.attitude)
         m.local_position_ned_send(self._ms(), *self.position, *self.velocity)
         m.extended_sys_state_send(0, self.landed_state)
-        m.mission_current_send(self.mission_current)
+        # ArduPilot's MISSION_CURRENT.total counts the mission without its seq 0 (home)
+        m.mission_current_send(self.mission_current, max(len(self.mission) - 1, 0))
         m.distance_sensor_send(self._ms(), 20, 4000, self.distance_cm, 10, 0, 25, 0)
         m.home_position_send(0, 0, 0, 0.5, -0.5, 0.0, [1, 0, 0, 0], 0, 0, 0)
 
@@ -124,10 +129,10 @@ class FakeArduCopter:
                     self.custom_mode = 9
             m.command_ack_send(msg.command, result)
         elif kind == "MISSION_REQUEST_LIST":
-            m.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), len(self.mission), 0)
+            self._deferred.append((time.monotonic() + self.mission_list_delay_s, list(self.mission), msg))
         elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
             seq = msg.seq
-            m.mission_item_int_send(msg.get_srcSystem(), msg.get_srcComponent(), seq, 3, self.mission[seq],
+            m.mission_item_int_send(msg.get_srcSystem(), msg.get_srcComponent(), seq, 3, self._serving[seq],
                                     int(seq == self.mission_current), 1, 0, 0, 0, 0, 0, 0, 10.0, 0)
 
     def _run(self) -> None:
@@ -139,6 +144,9 @@ class FakeArduCopter:
                 next_t = now + period
                 if not self.silent:
                     self._send_telemetry()
+            while self._deferred and self._deferred[0][0] <= now:
+                _, self._serving, req = self._deferred.pop(0)
+                self._conn.mav.mission_count_send(req.get_srcSystem(), req.get_srcComponent(), len(self._serving), 0)
             msg = self._conn.recv_match(blocking=True, timeout=0.005)
             if msg is None or msg.get_type() == "BAD_DATA":
                 continue
@@ -411,6 +419,45 @@ async def test_mission_rtl_item_is_flagged(rig: tuple[FakeArduCopter, MavsdkVehi
     peer.mission_current = 3
     await eventually(lambda: v.state().mission_item == 3, what="item 3")  # type: ignore[union-attr]
     assert v.state().mission_item_is_rtl  # type: ignore[union-attr]
+
+
+async def test_mission_uploaded_after_connect_is_downloaded_and_rtl_flagged() -> None:
+    port = free_udp_port()
+    peer = FakeArduCopter(port, mission=[16, 16], mission_current=1).start()
+    v = MavsdkVehicle(vehicle_config(port))
+    try:
+        await v.connect()
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 16}, what="first mission download")
+        # another ground station uploads a longer mission with an RTL item, and the vehicle reaches it
+        peer.mission = [16, 22, 16, 16, 20]
+        peer.mission_current = 4
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 22, 2: 16, 3: 16, 4: 20}, timeout_s=6.0,
+                         what="mission downloaded again")
+        await eventually(lambda: v.state().mission_item_is_rtl, what="RTL item flagged")  # type: ignore[union-attr]
+        await asyncio.sleep(0.5)  # (MAVSDK may still be finishing its own exchange)
+        downloads = len(peer.got("MISSION_REQUEST_LIST"))
+        await asyncio.sleep(1.0)  # the totals agree now: no further downloads
+        assert len(peer.got("MISSION_REQUEST_LIST")) == downloads
+    finally:
+        await v.close()
+        peer.stop()
+
+
+async def test_mission_changed_during_the_first_download_is_downloaded_again() -> None:
+    port = free_udp_port()
+    peer = FakeArduCopter(port, mission=[16, 16], mission_current=1, mission_list_delay_s=0.6).start()
+    v = MavsdkVehicle(vehicle_config(port))
+    try:
+        await v.connect()
+        # uploaded while the first download is still waiting for its answer (which has the old mission)
+        peer.mission = [16, 22, 16, 16, 20]
+        peer.mission_current = 4
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 22, 2: 16, 3: 16, 4: 20}, timeout_s=8.0,
+                         what="the new mission downloaded")
+        await eventually(lambda: v.state().mission_item_is_rtl, what="RTL item flagged")  # type: ignore[union-attr]
+    finally:
+        await v.close()
+        peer.stop()
 
 
 async def test_status_text_chunked_and_named_float(rig: tuple[FakeArduCopter, MavsdkVehicle]) -> None:

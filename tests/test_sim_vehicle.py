@@ -89,3 +89,51 @@ def test_deterministic() -> None:
     fly_mission(b)
     assert a.touchdown is not None and b.touchdown is not None
     assert np.array_equal(a.touchdown.position, b.touchdown.position)
+
+
+def _guided_step(step: float, params: VehicleParams | None = None) -> tuple[list[float], list[float], list[float]]:
+    """Hover at 2 m in GUIDED, then a north velocity step at t = 0: (times, velocities, shaped accelerations)."""
+    v = SimVehicle(wind=Wind(0.0, 0.0, 0.0, 0), drift=GpsDrift(0.0, 30.0, 0, jitter_m=0.0), params=params, seed=0)
+    v.p.imu_noise_rad = 0.0
+    v.arm()
+    v.set_mode(FlightMode.GUIDED)
+    while v.height_above_ground() < 2.0:
+        v.command_velocity(0.0, 0.0, -1.0, 0.0)
+        v.advance(0.05)
+    for _ in range(80):
+        v.command_velocity(0.0, 0.0, 0.0, 0.0)
+        v.advance(0.05)
+    t0 = v.t
+    ts, vs, acc = [], [], []
+    for k in range(600):
+        if k % 5 == 0:  # setpoints at 20 Hz
+            v.command_velocity(step, 0.0, 0.0, 0.0)
+        v.advance(0.01, substep=0.01)
+        ts.append(v.t - t0)
+        vs.append(float(v.vel[0]))
+        acc.append(float(v.guided.des_acc[0]))
+    return ts, vs, acc
+
+
+@pytest.mark.parametrize("step", [1.0, 0.3])
+def test_guided_velocity_step_is_shaped_like_arducopter(step: float) -> None:
+    """ArduCopter SITL (default tuning): ~0.3-0.4 s before 10 %, 50 % at 0.6-0.7 s, ~10-14 % overshoot."""
+    ts, vs, acc = _guided_step(step)
+    t = np.array(ts)
+    v = np.array(vs) / step
+    t10 = float(t[np.argmax(v >= 0.1)])
+    t50 = float(t[np.argmax(v >= 0.5)])
+    assert 0.25 <= t10 <= 0.5
+    assert 0.5 <= t50 <= 0.9
+    assert 0.05 <= v.max() - 1.0 <= 0.2
+    assert abs(v[-1] - 1.0) < 0.05  # settled within 6 s
+    p = VehicleParams()
+    a = np.array(acc)
+    assert np.abs(a).max() <= p.wp_accel_m_s2 + 1e-6  # WP_ACC
+    assert np.abs(np.diff(a)).max() / 0.01 <= p.psc_jerk_m_s3 + 1e-6  # PSC_JERK_NE
+
+
+def test_guided_without_shaping_is_the_fast_pi_loop() -> None:
+    ts, vs, _ = _guided_step(1.0, VehicleParams(guided_shaping=False))
+    t = np.array(ts)
+    assert float(t[np.argmax(np.array(vs) >= 0.5)]) < 0.4

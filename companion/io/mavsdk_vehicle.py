@@ -7,7 +7,9 @@ ArduCopter is the primary target, PX4 the second. What comes from where:
   `attitude_angular_velocity_body`), landed state, distance sensor, stream rates of those
   (`Telemetry.set_rate_*`), arm / disarm / takeoff / land (`Action`), mission progress and the mission
   itself (`MissionRaw`: the high-level Mission plugin mishandles ArduPilot's seq 0, the home item),
-  STATUSTEXT (`ServerUtility`), parameters (`Param`).
+  STATUSTEXT (`ServerUtility`), parameters (`Param`). The mission is downloaded at connect, when MAVSDK
+  reports it changed, and again whenever the progress total (MISSION_CURRENT.total) disagrees with the
+  downloaded one: a mission uploaded later by another ground station is noticed that way.
 - `MavlinkDirect` only where MAVSDK has no call:
   * HEARTBEAT, for the true flight mode: MAVSDK's flight-mode enum is PX4's and folds ArduCopter's
     LOITER and BRAKE into HOLD (see ardupilot_modes.py); armed comes from the same message.
@@ -74,6 +76,8 @@ STATUSTEXT_CHUNK = 50
 #: close() waits this long for MAVSDK calls still running in executor threads
 CLOSE_WAIT_S = 8.0
 NAMED_VALUE_NAME_MAX = 10
+#: downloads of a changed mission tried before waiting for the next change
+MISSION_RETRIES = 3
 
 MAV_RESULT_NAMES = {
     0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -211,6 +215,11 @@ class MavsdkVehicle:
         self._home: Ned | None = None
         self._mission_current = -1
         self._mission_commands: dict[int, int] = {}
+        self._mission_items: int | None = None  # items in the last download (None: none yet)
+        self._mission_lock = asyncio.Lock()
+        self._mission_reload_for: int | None = None  # progress.total a reload was started for
+        self._mission_reload: asyncio.Task[None] | None = None
+        self._progress_total: int | None = None  # the newest progress total (MAVSDK reports changes only)
         self._last_heartbeat_t = -math.inf
         self._link_ok = False
         self._state: _Latest[VehicleState] = _Latest()
@@ -469,10 +478,49 @@ class MavsdkVehicle:
         self._range.set(Range(now, float(m), valid))
 
     def _on_progress(self, p: Any) -> None:
+        self._progress_total = int(p.total)
+        self._check_mission_total(self._progress_total)
         if p.current != self._mission_current:
             self._mission_current = int(p.current)
             log.info("mission item %d%s", self._mission_current, " (RTL)" if self._current_is_rtl() else "")
             self._publish(self._clock())
+
+    def expected_progress_total(self, items: int) -> int:
+        """The mission progress total the autopilot reports for a mission of `items` downloaded items:
+        ArduPilot counts without its seq 0 (home), PX4 counts every item."""
+        if self.is_px4:
+            return items
+        return max(items - 1, 0)
+
+    def _check_mission_total(self, total: int) -> None:
+        """A mission uploaded after connect (by another ground station) shows as a progress total that
+        differs from the downloaded mission: download it again, in the background, once per new total."""
+        if self._mission_lock.locked() or self._closed:
+            return  # a download is under way; refresh_mission() checks again when it ends
+        if self._mission_items is not None and total == self.expected_progress_total(self._mission_items):
+            self._mission_reload_for = None
+            return
+        if total == self._mission_reload_for or (self._mission_reload is not None and not self._mission_reload.done()):
+            return
+        self._mission_reload_for = total
+        log.info("mission progress counts %d items, the downloaded mission %s: downloading it again", total,
+                 "none" if self._mission_items is None else self.expected_progress_total(self._mission_items))
+        self._mission_reload = self._spawn("mission-reload", self._reload_mission())
+
+    async def _reload_mission(self) -> None:
+        """Download until the mission agrees with the newest progress total. A total that still
+        disagrees after a good download is left alone (until it changes); a failed download is retried
+        after 1 s, at most MISSION_RETRIES times."""
+        for _ in range(MISSION_RETRIES):
+            target = self._mission_reload_for
+            if not await self.refresh_mission():
+                await asyncio.sleep(1.0)
+                continue
+            latest = self._progress_total
+            if latest is None or latest == target or self._mission_items is None or \
+                    latest == self.expected_progress_total(self._mission_items):
+                return
+            self._mission_reload_for = latest  # the mission changed again during the download
 
     def _current_is_rtl(self) -> bool:
         return self._mission_commands.get(self._mission_current) == MAV_CMD_NAV_RETURN_TO_LAUNCH
@@ -514,16 +562,20 @@ class MavsdkVehicle:
 
     async def refresh_mission(self) -> bool:
         """Download the mission (MissionRaw); False (logged) when the download fails."""
-        try:
-            items = await self._bounded("download the mission", self._mission.download_mission(),
-                                        self.config.mission_timeout_s)
-        except VehicleError as e:
-            log.warning("%s", e)
-            return False
-        self._mission_commands = {int(i.seq): int(i.command) for i in items}
+        async with self._mission_lock:
+            try:
+                items = await self._bounded("download the mission", self._mission.download_mission(),
+                                            self.config.mission_timeout_s)
+            except VehicleError as e:
+                log.warning("%s", e)
+                return False
+            self._mission_items = len(items)
+            self._mission_commands = {int(i.seq): int(i.command) for i in items}
         rtl = sorted(s for s, c in self._mission_commands.items() if c == MAV_CMD_NAV_RETURN_TO_LAUNCH)
         log.info("mission: %d items, RTL at %s", len(self._mission_commands), rtl or "none")
         self._publish(self._clock())
+        if self._progress_total is not None:  # a change reported while this download ran
+            self._check_mission_total(self._progress_total)
         return True
 
     @property

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,12 +22,33 @@ class PositionController:
         self.t_last: float | None = None
         self.disturbance = np.zeros(2)
         self.last_cmd: F64 | None = None
+        #: the velocity the autopilot should have now, answering the commands sent (its response model)
+        self.expected_velocity: F64 | None = None
+        self._sent: deque[tuple[float, F64]] = deque()
+        self._before: F64 = np.zeros(2)  # what the vehicle did before the first command
 
     def reset(self) -> None:
         self.integral = np.zeros(2)
         self.t_last = None
         self.disturbance = np.zeros(2)
         self.last_cmd = None
+        self.expected_velocity = None
+        self._sent.clear()
+        self._before = np.zeros(2)
+
+    def _expect(self, t: float, dt: float) -> F64:
+        """Advance the model of the autopilot's velocity response (dead time, then first order) to `t`."""
+        c = self.cfg
+        assert self.expected_velocity is not None
+        cutoff = t - c.response_delay_s
+        while len(self._sent) > 1 and self._sent[1][0] <= cutoff + 1e-9:
+            self._before = self._sent.popleft()[1]
+        if self._sent and self._sent[0][0] <= cutoff + 1e-9:
+            self._before = self._sent.popleft()[1]
+        u = self._before
+        k = 1.0 - math.exp(-dt / c.response_tau_s) if c.response_tau_s > 0.0 else 1.0
+        self.expected_velocity = self.expected_velocity + (u - self.expected_velocity) * k
+        return self.expected_velocity
 
     def speed_limit(self, height_m: float) -> float:
         c = self.cfg
@@ -35,16 +57,23 @@ class PositionController:
     def update(self, t: float, error_ne: F64, height_m: float, velocity_ne: F64 | None = None) -> F64:
         """Velocity (north, east) in m/s that drives `error_ne` (target minus position) to zero.
 
-        With the vehicle's measured velocity, the difference between what was commanded and what the
-        autopilot achieved (gusts its velocity loop has not caught yet) is low-passed and fed back
-        against itself: a disturbance observer that stiffens the vehicle from outside the autopilot.
+        With the vehicle's measured velocity, the difference between the velocity the autopilot should
+        have by now (the commands sent, through a model of its response: response_delay_s of dead time,
+        then a first-order lag of response_tau_s) and the one it has (gusts its velocity loop has not
+        caught yet) is low-passed and fed back against itself: a disturbance observer that stiffens the
+        vehicle from outside the autopilot. Without the response model the autopilot's own lag would
+        read as a disturbance, and the feedback would raise the loop gain where the autopilot lags most.
         """
         c = self.cfg
         dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
         self.t_last = t
-        if velocity_ne is not None and self.last_cmd is not None and c.disturbance_gain > 0.0:
-            miss = np.asarray(velocity_ne, dtype=float) - self.last_cmd
-            self.disturbance += (miss - self.disturbance) * min(1.0, dt / c.disturbance_tau_s)
+        if velocity_ne is not None and c.disturbance_gain > 0.0:
+            vel = np.asarray(velocity_ne, dtype=float)
+            if self.expected_velocity is None:
+                self.expected_velocity, self._before = vel.copy(), vel.copy()
+            else:
+                miss = vel - self._expect(t, dt)
+                self.disturbance += (miss - self.disturbance) * min(1.0, dt / c.disturbance_tau_s)
         limit = self.speed_limit(height_m)
         e = np.asarray(error_ne, dtype=float)
         p = c.kp * e
@@ -61,6 +90,7 @@ class PositionController:
             if float(np.hypot(*e)) < c.integral_zone_m:
                 self.integral -= c.ki * e * dt
         self.last_cmd = v.copy()
+        self._sent.append((t, v.copy()))
         return v
 
 

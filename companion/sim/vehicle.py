@@ -6,6 +6,16 @@ produces the horizontal acceleration, and linear drag couples the airframe to th
 navigates on its estimate, which carries a drifting GPS error (GpsDrift), so its RTL lands where it
 *believes* home is. GUIDED accepts velocity setpoints and stops the vehicle 3 s after the last one, as
 ArduCopter's GUID_TIMEOUT does.
+
+GUIDED velocity setpoints go through what ArduCopter 4.x does with them (AC_PosControl
+input_vel_accel_NE, update_NE_controller): each arrives after `setpoint_latency_s`; the command is shaped
+into a desired velocity and acceleration with an acceleration limit (WP_ACC) and a jerk limit
+(PSC_JERK_NE) by the square-root controller of AP_Math/control.cpp; a position target moves with the
+desired velocity, its error adds a correction (PSC_NE_POS_P); the velocity PID (PSC_NE_VEL_P/I/D) plus
+the desired acceleration as feed-forward give the acceleration command, and the attitude follows it with
+the lag of ATC_INPUT_TC shaping and the rate loops (`guided_tilt_tau_s`). The result matches
+ArduCopter SITL's step response (sitl_tests/step_response.py): ~0.3 s before the velocity moves, ~10 %
+overshoot. Other modes keep the simpler PI velocity loop.
 """
 
 from __future__ import annotations
@@ -50,6 +60,18 @@ class VehicleParams:
     imu_noise_rad: float = math.radians(0.15)
     yaw_bias_rad: float = math.radians(1.0)
     baro_offset_m: float = 0.1
+    # GUIDED velocity control as ArduCopter 4.x does it (parameter defaults of ArduCopter 4.6/4.7)
+    guided_shaping: bool = True  # False: GUIDED setpoints go straight to the PI velocity loop
+    setpoint_latency_s: float = 0.02  # link and scheduling delay of a setpoint
+    wp_accel_m_s2: float = 2.5  # WP_ACC: acceleration limit of the command shaping
+    psc_jerk_m_s3: float = 5.0  # PSC_JERK_NE: jerk limit of the command shaping
+    psc_pos_p: float = 1.0  # PSC_NE_POS_P
+    psc_vel_p: float = 2.0  # PSC_NE_VEL_P
+    psc_vel_i: float = 1.0  # PSC_NE_VEL_I
+    psc_vel_d: float = 0.25  # PSC_NE_VEL_D
+    psc_vel_filt_hz: float = 5.0  # PSC_NE_VEL_FLTE / FLTD
+    guided_tilt_tau_s: float = 0.15  # ATC_INPUT_TC: shaping of the attitude target
+    guided_angle_tau_s: float = 0.2  # lag of the angle loop behind its target (1 / ATC_ANG_RLL_P 4.5)
 
 
 @dataclass
@@ -117,6 +139,9 @@ class SimVehicle:
         self.link_up = True
         self._event = asyncio.Event()
         self._imu_noise = np.zeros(3)
+        self._in_flight: list[tuple[float, F64, float]] = []  # setpoints on their way: (arrival, vel, yaw rate)
+        self.guided = GuidedVelocityControl(self.p)
+        self._att_target = np.zeros(2)  # roll, pitch target of the shaped attitude input (GUIDED)
 
     # ---- estimates ------------------------------------------------------------------------------------
     def _est_err(self) -> F64:
@@ -170,10 +195,12 @@ class SimVehicle:
         self._require_link()
         if not all(math.isfinite(x) for x in (north, east, down, yaw_rate)):
             raise VehicleError("non-finite setpoint")
+        self.command_velocity(north, east, down, yaw_rate)
+
+    def command_velocity(self, north: float, east: float, down: float, yaw_rate: float) -> None:
+        """A GUIDED velocity setpoint (NED m/s, rad/s); it takes effect after setpoint_latency_s."""
         if self.mode is FlightMode.GUIDED:
-            self.cmd_vel = np.array([north, east, down])
-            self.cmd_yaw_rate = yaw_rate
-            self.guided_t = self.t
+            self._in_flight.append((self.t + self.p.setpoint_latency_s, np.array([north, east, down]), yaw_rate))
 
     async def release_control(self, mode: FlightMode | None) -> None:
         self._require_link()
@@ -218,6 +245,8 @@ class SimVehicle:
         if mode is FlightMode.GUIDED:
             self.guided_t = self.t
             self.cmd_vel = np.zeros(3)
+        self._in_flight.clear()
+        self.guided.active = False
 
     def start_mission(self, items: list[MissionItem]) -> None:
         self.mission = list(items)
@@ -297,6 +326,9 @@ class SimVehicle:
         if not self.armed:
             self.vel[:] = 0.0
             return
+        while self._in_flight and self._in_flight[0][0] <= self.t + 1e-9:
+            _, self.cmd_vel, self.cmd_yaw_rate = self._in_flight.pop(0)
+            self.guided_t = self.t
         cmd = self._mode_command()
         if not self.in_air and cmd[2] >= -0.05:
             self.vel[:] = 0.0
@@ -306,9 +338,15 @@ class SimVehicle:
                 self.armed = False  # ArduCopter disarms after landing in LAND
             return
         # horizontal velocity loop on the estimate (estimate velocity ~ true velocity)
-        err = cmd[:2] - self.vel[:2]
-        self.vel_int = np.clip(self.vel_int + p.vel_ki * err * dt, -p.accel_max_m_s2, p.accel_max_m_s2)
-        acc_cmd = p.vel_kp * err + self.vel_int
+        tilt_tau = p.tilt_tau_s
+        if self.mode is FlightMode.GUIDED and p.guided_shaping:
+            acc_cmd = self.guided.update(cmd[:2], self.est_position()[:2], self.vel[:2], dt)
+            tilt_tau = p.guided_tilt_tau_s
+        else:
+            self.guided.active = False
+            err = cmd[:2] - self.vel[:2]
+            self.vel_int = np.clip(self.vel_int + p.vel_ki * err * dt, -p.accel_max_m_s2, p.accel_max_m_s2)
+            acc_cmd = p.vel_kp * err + self.vel_int
         a = float(np.hypot(*acc_cmd))
         if a > p.accel_max_m_s2:
             acc_cmd *= p.accel_max_m_s2 / a
@@ -317,7 +355,15 @@ class SimVehicle:
         a_right = -s * acc_cmd[0] + c * acc_cmd[1]
         pitch_d = float(np.clip(math.atan2(-a_fwd, G), -p.tilt_max_rad, p.tilt_max_rad))
         roll_d = float(np.clip(math.atan2(a_right * math.cos(pitch_d), G), -p.tilt_max_rad, p.tilt_max_rad))
-        k = min(1.0, dt / p.tilt_tau_s)
+        if tilt_tau is p.guided_tilt_tau_s and p.guided_angle_tau_s > 0.0:
+            # the attitude target is shaped (ATC_INPUT_TC), the angle loop (1 / ATC_ANG_*_P) follows it
+            k1 = min(1.0, dt / tilt_tau)
+            self._att_target += (np.array([roll_d, pitch_d]) - self._att_target) * k1
+            roll_d, pitch_d = float(self._att_target[0]), float(self._att_target[1])
+            tilt_tau = p.guided_angle_tau_s
+        else:
+            self._att_target = np.array([self.roll, self.pitch])
+        k = min(1.0, dt / tilt_tau)
         new_roll = self.roll + (roll_d - self.roll) * k
         new_pitch = self.pitch + (pitch_d - self.pitch) * k
         yaw_rate = self.cmd_yaw_rate if self.mode is FlightMode.GUIDED and \
@@ -345,3 +391,64 @@ class SimVehicle:
         elif -self.pos[2] > gh + 0.05:
             self.in_air = True
             self.touchdown = None
+
+
+def sqrt_controller(error: F64, p: float, second_ord_lim: float, dt: float) -> F64:
+    """AP_Math's sqrt_controller (vector form): linear (gain p) near zero, square root beyond
+    second_ord_lim / p² so that the correction's own rate stays within second_ord_lim; never
+    overshoots the error within one step."""
+    length = float(np.hypot(*error))
+    if length <= 0.0:
+        return np.zeros(2)
+    if second_ord_lim <= 0.0:
+        corr = length * p
+    else:
+        linear = second_ord_lim / (p * p)
+        corr = math.sqrt(2.0 * second_ord_lim * (length - linear / 2.0)) if length > linear else length * p
+    if dt > 0.0:
+        corr = min(corr, length / dt)
+    return error * (corr / length)
+
+
+def _limit(v: F64, max_len: float) -> F64:
+    n = float(np.hypot(*v))
+    return v * (max_len / n) if n > max_len > 0.0 else v
+
+
+class GuidedVelocityControl:
+    """ArduCopter's horizontal GUIDED velocity control (AC_PosControl input_vel_accel_NE and
+    update_NE_controller): jerk- and acceleration-limited command shaping into a desired velocity,
+    acceleration and a moving position target, then position P and velocity PID with feed-forward."""
+
+    def __init__(self, p: VehicleParams) -> None:
+        self.p = p
+        self.active = False
+        self.des_vel = np.zeros(2)
+        self.des_acc = np.zeros(2)
+        self.pos_target = np.zeros(2)
+        self._i = np.zeros(2)
+        self._err = np.zeros(2)
+        self._d = np.zeros(2)
+
+    def update(self, cmd_ne: F64, pos_ne: F64, vel_ne: F64, dt: float) -> F64:
+        """Acceleration command (NE, m/s²) for velocity setpoint cmd_ne, from position and velocity."""
+        p = self.p
+        if not self.active:  # init_NE_controller: start from where the vehicle is and how it moves
+            self.active = True
+            self.des_vel, self.des_acc, self.pos_target = vel_ne.copy(), np.zeros(2), pos_ne.copy()
+            self._i, self._err, self._d = np.zeros(2), np.zeros(2), np.zeros(2)
+        # update_pos_vel_accel, then shape_vel_accel toward the command
+        self.pos_target = self.pos_target + self.des_vel * dt + 0.5 * self.des_acc * dt * dt
+        self.des_vel = self.des_vel + self.des_acc * dt
+        kpa = p.psc_jerk_m_s3 / p.wp_accel_m_s2
+        acc_t = _limit(sqrt_controller(cmd_ne - self.des_vel, kpa, p.psc_jerk_m_s3, dt), p.wp_accel_m_s2)
+        self.des_acc = self.des_acc + _limit(acc_t - self.des_acc, p.psc_jerk_m_s3 * dt)
+        # position P (square-root, acceleration-limited) with the desired velocity as feed-forward
+        vel_target = self.des_vel + sqrt_controller(self.pos_target - pos_ne, p.psc_pos_p, p.wp_accel_m_s2, dt)
+        # velocity PID on the filtered error, desired acceleration as feed-forward
+        alpha = dt / (dt + 1.0 / (2.0 * math.pi * p.psc_vel_filt_hz))
+        prev = self._err
+        self._err = self._err + alpha * (vel_target - vel_ne - self._err)
+        self._d = self._d + alpha * ((self._err - prev) / dt - self._d)
+        self._i = _limit(self._i + p.psc_vel_i * self._err * dt, p.accel_max_m_s2)
+        return self.des_acc + p.psc_vel_p * self._err + self._i + p.psc_vel_d * self._d

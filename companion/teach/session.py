@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -117,6 +117,20 @@ class TeachSession:
         else:
             spread = 0.0
         self.quality.append(feat * spread * (0.5 + 0.5 * blur_score(image)))
+
+    def provisional(self) -> tuple[TeachSummary, dict[int, GroundFeatures]]:
+        """The recorded keyframes with anchor offsets from the autopilot's positions only (nothing
+        chained, nothing written): what the app holds while `finish()` computes the chain. It lets the
+        landing logic know a teach exists; a landing must not fly on it."""
+        kfs = self.store.load()
+        if not kfs:
+            raise ValueError("no keyframes recorded")
+        a = kfs[0].info
+        infos = tuple(replace(k.info, anchor_n=k.info.north - a.north, anchor_e=k.info.east - a.east, chained=False)
+                      for k in kfs)
+        gn, ge = self.ground_ne if self.ground_ne is not None else (a.north, a.east)
+        summary = TeachSummary(infos, gn - a.north, ge - a.east, 1.0)
+        return summary, {k.info.index: to_features(k) for k in kfs}
 
     def finish(self) -> TeachSummary:
         """Chain the keyframes to the anchor, score learnability, mark the store complete."""
