@@ -18,6 +18,7 @@ from companion.landing.machine import (
     LandingMachine,
     LandingState,
     Row,
+    keyframe_order,
 )
 from companion.teach.model import KeyframeInfo, TeachSummary
 from companion.types import Attitude, Fix, FlightMode, Ned, NoFix, NoFixReason, Range, VehicleState
@@ -224,12 +225,25 @@ def test_speed_limit_scales_with_height() -> None:
         math.hypot(out.setpoint.north, out.setpoint.east) <= CFG.control.min_speed_limit_m_s + 1e-6
 
 
-def test_vision_request_picks_keyframe_below_height() -> None:
+def test_vision_request_picks_keyframes_next_in_height_on_a_vertical_ladder() -> None:
     m = machine_in(S.DESCEND_MATCH)
     m.step(inp(100.1, h=2.4))
     req = m.vision_request()
-    assert req is not None and req.keyframes[0] == 5  # 2.0 m keyframe
-    assert set(req.keyframes[1:]) == {4, 6}
+    assert req is not None and set(req.keyframes[:2]) == {5, 6}  # 2.0 and 3.0 m, around 2.4 m, first
+
+
+def test_vision_request_prefers_a_keyframe_that_covers_the_spot_below() -> None:
+    # a sideways climb: the keyframes at 0.7-1.2 m were taken 1-1.4 m to the side, the one at 1.8 m
+    # is 1.4 m off but sees much more; at 1 m over the takeoff point the 1.8 m keyframe comes first
+    heights = [0.2, 0.5, 0.7, 1.0, 1.2, 1.8, 3.0]
+    offsets = [0.0, 0.3, 0.9, 1.2, 1.35, 1.4, 1.5]
+    kfs = tuple(KeyframeInfo(i, h, 0.0, 0.0, 0.0, 0.0, d, -h, float(i), anchor_n=0.0, anchor_e=d)
+                for i, (h, d) in enumerate(zip(heights, offsets, strict=True)))
+    order = keyframe_order(kfs, 1.0, np.zeros(2), below=3)
+    assert order[0] == 5 and 3 not in order[:1]
+    # the same ladder straight up: the keyframe at the live height comes first
+    straight = tuple(KeyframeInfo(i, h, 0.0, 0.0, 0.0, 0.0, 0.0, -h, float(i)) for i, h in enumerate(heights))
+    assert keyframe_order(straight, 1.0, np.zeros(2), below=3)[0] in (3, 4)
 
 
 def test_recovery_attempts_are_bounded() -> None:
