@@ -296,3 +296,21 @@ def test_the_apps_step_aware_height_overrides_the_rangefinder() -> None:
     m = machine_in(S.DESCEND_MATCH)
     out = m.step(inp(101.0, h=1.0, vision=fix(101.0, kf=3, h=1.0)))
     assert out.state is S.HOLD_1M
+
+
+def test_final_descent_pauses_while_a_gust_has_pushed_the_vehicle_off() -> None:
+    m = machine_in(S.FINAL_DESCENT)
+    speed = CFG.control.final_descent_speed_m_s
+    out = m.step(inp(100.1, h=0.6, vehicle=vs(100.1, h=0.6)))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
+    # the EKF (and so the estimate) moves 0.3 m: the descent stops, the correction goes on
+    out = m.step(inp(100.2, h=0.6, vehicle=vs(100.2, h=0.6, ne=(0.3, 0.0))))
+    assert out.state is S.FINAL_DESCENT and out.setpoint is not None
+    assert out.setpoint.down == 0.0 and out.setpoint.north < 0.0
+    out = m.step(inp(100.3, h=0.6, vehicle=vs(100.3, h=0.6, ne=(0.05, 0.0))))  # back within 10 cm
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
+    t = 100.3
+    while t < 100.3 + CFG.control.final_pause_max_s + 1.0:  # pushed off for good: it lands anyway
+        t += 0.1
+        out = m.step(inp(t, h=0.6, vehicle=vs(t, h=0.6, ne=(0.3, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)

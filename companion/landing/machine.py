@@ -251,6 +251,8 @@ class LandingMachine:
         self._reset_landing()
         self._now = 0.0
         self._height: float | None = None
+        self._final_t: float | None = None  # last final-descent step, and its pauses so far (gusts)
+        self._final_paused_s = 0.0
         self._ekf_ne: F64 | None = None
 
     def _reset_landing(self) -> None:
@@ -342,6 +344,8 @@ class LandingMachine:
             return  # not an event this state reacts to
         tr = Transition(now, self.state, row.next, event, row.action, detail)
         self.state, self.entered_at = row.next, now
+        if row.next is S.FINAL_DESCENT:
+            self._final_t, self._final_paused_s = None, 0.0
         self.history.append(tr)
         out.transition = tr
         sev = Severity.WARNING if row.next is S.FALLBACK else Severity.INFO
@@ -599,8 +603,16 @@ class LandingMachine:
             self.pc.reset()
             out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
             return None, ""
-        vel = self.pc.update(inp.now, self.target() - pos, max(h, 0.0), self._velocity(inp))
-        out.setpoint = Setpoint(float(vel[0]), float(vel[1]), c.final_descent_speed_m_s)
+        err = self.target() - pos
+        vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))
+        down = c.final_descent_speed_m_s
+        dt = 0.0 if self._final_t is None else max(0.0, inp.now - self._final_t)
+        self._final_t = inp.now
+        if c.final_pause_m > 0.0 and float(np.hypot(*err)) > c.final_pause_m and \
+                self._final_paused_s < c.final_pause_max_s:
+            down = 0.0  # pushed off by a gust: hold the height until the position is back
+            self._final_paused_s += dt
+        out.setpoint = Setpoint(float(vel[0]), float(vel[1]), down)
         return None, ""
 
     def _near_ground(self, inp: Inputs) -> bool:
