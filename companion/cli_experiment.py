@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
             print(note)
         print(f"(tables, CSV and plots in {out / n})")
     flights = sum(len(v) for n, v in results.items() if not (n == "lens" and "environments" in results))
-    resees = sum("lens" in r for r in results.get("environments", results.get("lens", [])))
+    # a re-seen flight carries the per-lens results (a dict); every flight's own "lens" names its camera
+    resees = sum(isinstance(r.get("lens"), dict) for r in results.get("environments", results.get("lens", [])))
     if args.name == "all":
         from companion.experiments.results_doc import write_results_doc
 
@@ -131,7 +132,7 @@ def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Nam
     for r in flown:
         results[r["experiment"]].append(r)
     if "lens" in names and "environments" in names:
-        results["lens"] = [r for r in results["environments"] if "lens" in r]
+        results["lens"] = [r for r in results["environments"] if isinstance(r.get("lens"), dict)]
     for n, rs in results.items():
         rs.sort(key=lambda r: (str(r.get("group")), int(r.get("index", 0))))
         save_results(rs, out / n / "trials.json")

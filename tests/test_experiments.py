@@ -58,7 +58,7 @@ def fake_trial(spec: TrialSpec) -> dict[str, Any]:
         "landing_error_m": err, "baseline_error_m": 2.0, "success": err <= 0.5, "states": ["IDLE", "LANDED"],
         "transitions": [{"event": "TEACH_DONE", "detail": "30 keyframes"}], "seed": sc.seed, "path": sc.path,
         "wind_m_s": sc.wind_m_s, "gust_m_s": sc.gust_m_s, "touchdown": td, "takeoff": [0.0, 0.0],
-        "landing_attempts": 100, "landing_nofix": 5, "landing_failed_pct": 5.0,
+        "landing_attempts": 100, "landing_nofix": 5, "landing_failed_pct": 5.0, "lens": "fisheye",
         "track": {"init": [0, 0, 0.2], "top": [2.0, 1.0, 8.0], "start": [0.5, 0.5, 8.0]},
         "experiment": spec.experiment, "group": spec.group, "index": spec.index, "tags": spec.tags,
     }
@@ -184,7 +184,7 @@ def fake_results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[dic
     out: dict[str, list[dict[str, Any]]] = {}
     for r in run_specs(specs, jobs=1, fn=fake_trial, stream=io.StringIO()):
         out.setdefault(r["experiment"], []).append(r)
-    out["lens"] = [r for r in out["environments"] if "lens" in r]
+    out["lens"] = [r for r in out["environments"] if isinstance(r.get("lens"), dict)]
     return out
 
 
