@@ -108,7 +108,7 @@ class ControlConfig(Section):
     align_threshold_max_m: float = P(0.12, "the relaxed alignment threshold never exceeds this", "m", gt=0.0, le=2.0)
     align_frames: int = P(8, "consecutive aligned frames needed to start the final descent", "count", ge=1, le=200)
     visual_below_hold: bool = P(True, "keep visual guidance below the hold height while keyframes allow it", "")
-    final_pause_m: float = P(0.1, "in the final descent the vehicle stops descending while its horizontal error exceeds this (a gust pushed it off), and goes on once back (0 disables)", "m", ge=0.0, le=2.0)
+    final_pause_m: float = P(0.0, "in the final descent the vehicle stops descending while its horizontal error exceeds this (a gust pushed it off), and goes on once back (0 disables; 0.1 measured worse on turf in 7/12 wind)", "m", ge=0.0, le=2.0)
     final_pause_max_s: float = P(8.0, "the final descent pauses for at most this long in all, then goes down regardless", "s", ge=0.0, le=120.0)
     final_visual_min_m: float = P(0.25, "visual guidance ends at this height; below it the descent is blind", "m", ge=0.0, le=5.0)
     height_kp: float = P(1.0, "height hold gain", "1/s", ge=0.0, le=10.0)

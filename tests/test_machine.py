@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import Config
+from companion.config import Config, ControlConfig
 from companion.landing.machine import (
     ACTIVE,
     TRANSITIONS,
@@ -299,7 +299,12 @@ def test_the_apps_step_aware_height_overrides_the_rangefinder() -> None:
 
 
 def test_final_descent_pauses_while_a_gust_has_pushed_the_vehicle_off() -> None:
-    m = machine_in(S.FINAL_DESCENT)
+    cfg = Config(control=ControlConfig(final_pause_m=0.1))
+    m = LandingMachine(cfg)
+    m.set_teach(teach())
+    m.state, m.entered_at, m.takeover_at, m.guided_seen = S.FINAL_DESCENT, 100.0, 100.0, True
+    m.step(inp(100.0, vision=fix(100.0)))
+    m.state = S.FINAL_DESCENT
     speed = CFG.control.final_descent_speed_m_s
     out = m.step(inp(100.1, h=0.6, vehicle=vs(100.1, h=0.6)))
     assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
@@ -310,7 +315,7 @@ def test_final_descent_pauses_while_a_gust_has_pushed_the_vehicle_off() -> None:
     out = m.step(inp(100.3, h=0.6, vehicle=vs(100.3, h=0.6, ne=(0.05, 0.0))))  # back within 10 cm
     assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
     t = 100.3
-    while t < 100.3 + CFG.control.final_pause_max_s + 1.0:  # pushed off for good: it lands anyway
+    while t < 100.3 + cfg.control.final_pause_max_s + 1.0:  # pushed off for good: it lands anyway
         t += 0.1
         out = m.step(inp(t, h=0.6, vehicle=vs(t, h=0.6, ne=(0.3, 0.0))))
     assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
