@@ -308,6 +308,7 @@ class App:
             if frame is not None and frame.image is not None:
                 last_frame_t = frame.t
             vs = self.vehicle.state()
+            h = None if vs is None else self._height(vs)  # once per step: the step detector keeps time
             cmd = None
             with contextlib.suppress(asyncio.QueueEmpty):
                 cmd = self.commands.get_nowait()
@@ -320,8 +321,8 @@ class App:
             t_vis = 0.0
             try:
                 if frame is not None and frame.image is not None and vs is not None:
-                    await self._teach_step(frame, vs)
-                    vision, t_vis = await self._vision_step(frame, vs)
+                    await self._teach_step(frame, vs, h)
+                    vision, t_vis = await self._vision_step(frame, vs, h)
                     vision_ne = (vs.position.north, vs.position.east)
             except CompanionError as e:
                 self._fault = f"{type(e).__name__}: {e}"
@@ -330,7 +331,7 @@ class App:
                 self._fault = f"{type(e).__name__}: {e}"
             inp = Inputs(now=now, vehicle=vs, range=self.range, frame_t=last_frame_t, vision=vision,
                          vision_ekf_ne=vision_ne, teach_done=self._teach_done, command=cmd, fault=self._fault,
-                         height_m=None if vs is None else self._height(vs))
+                         height_m=h)
             out = self.machine.step(inp)
             if state_before is not LandingState.IDLE:
                 self._resume_start = False
@@ -342,7 +343,7 @@ class App:
                     frame.image is not None and vs is not None:
                 try:  # armed, still on the ground: the store and the takeoff point now, this frame the anchor
                     await self._begin_teach(frame, vs)
-                    await self._teach_step(frame, vs)
+                    await self._teach_step(frame, vs, h)
                 except CompanionError as e:
                     self._fault = f"{type(e).__name__}: {e}"
             self._record(frame, vs, vision, out, t_vis)
@@ -375,7 +376,7 @@ class App:
         if r is not None and r.usable:  # the takeoff plane is the ground the vehicle stands on
             self.ground.anchor(vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch), vs.position.down)
 
-    async def _teach_step(self, frame: Frame, vs: VehicleState) -> None:
+    async def _teach_step(self, frame: Frame, vs: VehicleState, h: float | None) -> None:
         st = self.machine.state
         if st is not LandingState.ASCEND_RECORD:
             return
@@ -385,7 +386,6 @@ class App:
         assert teach is not None
         if self._chain_task is not None:  # the climb is over; the chain is being computed
             return
-        h = self._height(vs)
         if h is None:
             return
         took = await asyncio.to_thread(teach.consider, frame, vs.attitude, h, vs.position.north, vs.position.east,
@@ -470,9 +470,8 @@ class App:
             return None
         return reading.height_m
 
-    async def _vision_step(self, frame: Frame, vs: VehicleState) -> tuple[Fix | NoFix | None, float]:
+    async def _vision_step(self, frame: Frame, vs: VehicleState, h: float | None) -> tuple[Fix | NoFix | None, float]:
         req = self.machine.vision_request()
-        h = self._height(vs)
         if req is None or h is None or self.machine.teach is None:
             return None, 0.0
         kfs = self.machine.teach.keyframes
