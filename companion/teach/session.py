@@ -150,8 +150,8 @@ class TeachSession:
                                              feats[parent.info.index], parent.info.index)
 
             offsets, self.links = chain_to_anchor(kfs, locate)
-            for kf, (an, ae, ok) in zip(kfs, offsets, strict=True):
-                self.store.update_anchor(kf.info.index, an, ae, ok)
+            self.store.update_anchors([(kf.info.index, an, ae, ok)
+                                       for kf, (an, ae, ok) in zip(kfs, offsets, strict=True)])
             kfs = self.store.load()
         a = kfs[0].info
         gn, ge = self.ground_ne if self.ground_ne is not None else (a.north, a.east)
