@@ -10,12 +10,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from sim_helpers import guided_at
 
 from companion.config import ControlConfig
 from companion.landing.control import PositionController
-from companion.sim.vehicle import SimVehicle
-from companion.sim.wind import GpsDrift, Wind
-from companion.types import FlightMode
 
 DT = 1.0 / 15.0
 
@@ -59,13 +57,7 @@ def test_the_autopilot_lag_is_not_a_disturbance_but_a_gust_is() -> None:
 
 
 def test_hold_on_the_arducopter_like_vehicle_does_not_circle() -> None:
-    v = SimVehicle(wind=Wind(0.0, 0.0, 0.0, 0), drift=GpsDrift(0.0, 30.0, 0, jitter_m=0.0), seed=0)
-    v.p.imu_noise_rad = 0.0
-    v.arm()
-    v.set_mode(FlightMode.GUIDED)
-    while v.height_above_ground() < 1.0:
-        v.command_velocity(0.0, 0.0, -0.5, 0.0)
-        v.advance(0.05)
+    v = guided_at(1.0, 0.5)
     target = v.pos[:2] + np.array([0.3, -0.2])
     pc = PositionController(ControlConfig())
     errors = []

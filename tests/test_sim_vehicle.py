@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from sim_helpers import guided_at
 
 from companion.ports import VehicleError
 from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams
@@ -93,13 +94,7 @@ def test_deterministic() -> None:
 
 def _guided_step(step: float, params: VehicleParams | None = None) -> tuple[list[float], list[float], list[float]]:
     """Hover at 2 m in GUIDED, then a north velocity step at t = 0: (times, velocities, shaped accelerations)."""
-    v = SimVehicle(wind=Wind(0.0, 0.0, 0.0, 0), drift=GpsDrift(0.0, 30.0, 0, jitter_m=0.0), params=params, seed=0)
-    v.p.imu_noise_rad = 0.0
-    v.arm()
-    v.set_mode(FlightMode.GUIDED)
-    while v.height_above_ground() < 2.0:
-        v.command_velocity(0.0, 0.0, -1.0, 0.0)
-        v.advance(0.05)
+    v = guided_at(2.0, 1.0, params)
     for _ in range(80):
         v.command_velocity(0.0, 0.0, 0.0, 0.0)
         v.advance(0.05)
