@@ -68,6 +68,8 @@ class FakeArduCopter:
     mission_current: int = 0
     #: MISSION_REQUEST_LIST is answered this late, with the mission as it was when asked
     mission_list_delay_s: float = 0.0
+    #: MISSION_CURRENT carries the mission's total (older autopilots leave the extension field at 0)
+    report_total: bool = True
     received: list[Received] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -109,7 +111,7 @@ class FakeArduCopter:
         m.local_position_ned_send(self._ms(), *self.position, *self.velocity)
         m.extended_sys_state_send(0, self.landed_state)
         # ArduPilot's MISSION_CURRENT.total counts the mission without its seq 0 (home)
-        m.mission_current_send(self.mission_current, max(len(self.mission) - 1, 0))
+        m.mission_current_send(self.mission_current, max(len(self.mission) - 1, 0) if self.report_total else 0)
         m.distance_sensor_send(self._ms(), 20, 4000, self.distance_cm, 10, 0, 25, 0)
         m.home_position_send(0, 0, 0, 0.5, -0.5, 0.0, [1, 0, 0, 0], 0, 0, 0)
 
@@ -455,6 +457,41 @@ async def test_mission_changed_during_the_first_download_is_downloaded_again() -
         await eventually(lambda: v.mission_commands == {0: 16, 1: 22, 2: 16, 3: 16, 4: 20}, timeout_s=8.0,
                          what="the new mission downloaded")
         await eventually(lambda: v.state().mission_item_is_rtl, what="RTL item flagged")  # type: ignore[union-attr]
+    finally:
+        await v.close()
+        peer.stop()
+
+
+async def test_mission_with_a_new_total_is_downloaded_before_the_vehicle_reaches_its_items() -> None:
+    """A mission uploaded while the vehicle is still at item 1: only MISSION_CURRENT.total shows it."""
+    port = free_udp_port()
+    peer = FakeArduCopter(port, mission=[16, 16, 16], mission_current=1).start()
+    v = MavsdkVehicle(vehicle_config(port))
+    try:
+        await v.connect()
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 16, 2: 16}, what="first mission download")
+        peer.mission = [16, 16, 22, 16, 20]
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 16, 2: 22, 3: 16, 4: 20}, timeout_s=6.0,
+                         what="the new mission downloaded while at item 1")
+    finally:
+        await v.close()
+        peer.stop()
+
+
+async def test_mission_without_totals_is_downloaded_when_the_current_item_is_unknown() -> None:
+    """An autopilot whose MISSION_CURRENT has no total: an unknown current item still shows the change."""
+    port = free_udp_port()
+    peer = FakeArduCopter(port, mission=[16, 16], mission_current=1, report_total=False).start()
+    v = MavsdkVehicle(vehicle_config(port))
+    try:
+        await v.connect()
+        await eventually(lambda: v.mission_commands == {0: 16, 1: 16}, what="first mission download")
+        peer.mission = [16, 22, 16, 16, 20]
+        await asyncio.sleep(1.0)
+        assert v.mission_commands == {0: 16, 1: 16}, "a total of 0 means 'not supported', not 'no mission'"
+        peer.mission_current = 4
+        await eventually(lambda: v.state().mission_item_is_rtl, timeout_s=6.0,  # type: ignore[union-attr]
+                         what="the new mission downloaded and its RTL item flagged")
     finally:
         await v.close()
         peer.stop()

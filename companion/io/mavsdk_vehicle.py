@@ -8,8 +8,9 @@ ArduCopter is the primary target, PX4 the second. What comes from where:
   (`Telemetry.set_rate_*`), arm / disarm / takeoff / land (`Action`), mission progress and the mission
   itself (`MissionRaw`: the high-level Mission plugin mishandles ArduPilot's seq 0, the home item),
   STATUSTEXT (`ServerUtility`), parameters (`Param`). The mission is downloaded at connect, when MAVSDK
-  reports it changed, and again whenever the progress total (MISSION_CURRENT.total) disagrees with the
-  downloaded one: a mission uploaded later by another ground station is noticed that way.
+  reports it changed, and again whenever MISSION_CURRENT (its total, read through MavlinkDirect, or its
+  current item) disagrees with the downloaded one: a mission uploaded later by another ground station
+  is noticed that way. MAVSDK's own progress total cannot serve: it is the size of MAVSDK's last download.
 - `MavlinkDirect` only where MAVSDK has no call:
   * HEARTBEAT, for the true flight mode: MAVSDK's flight-mode enum is PX4's and folds ArduCopter's
     LOITER and BRAKE into HOLD (see ardupilot_modes.py); armed comes from the same message.
@@ -76,8 +77,10 @@ STATUSTEXT_CHUNK = 50
 #: close() waits this long for MAVSDK calls still running in executor threads
 CLOSE_WAIT_S = 8.0
 NAMED_VALUE_NAME_MAX = 10
+#: MISSION_CURRENT.total when the vehicle holds no mission
+MISSION_TOTAL_NONE = 65535
 #: downloads of a changed mission tried before waiting for the next change
-MISSION_RETRIES = 3
+MISSION_RETRIES = 6
 
 MAV_RESULT_NAMES = {
     0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -217,9 +220,8 @@ class MavsdkVehicle:
         self._mission_commands: dict[int, int] = {}
         self._mission_items: int | None = None  # items in the last download (None: none yet)
         self._mission_lock = asyncio.Lock()
-        self._mission_reload_for: int | None = None  # progress.total a reload was started for
-        self._mission_reload: asyncio.Task[None] | None = None
-        self._progress_total: int | None = None  # the newest progress total (MAVSDK reports changes only)
+        self._mission_dirty = asyncio.Event()  # the mission may have changed: download it (again)
+        self._progress_total: int | None = None  # the newest MISSION_CURRENT.total (None: not seen yet)
         self._last_heartbeat_t = -math.inf
         self._link_ok = False
         self._state: _Latest[VehicleState] = _Latest()
@@ -279,7 +281,7 @@ class MavsdkVehicle:
                                    "local position (LOCAL_POSITION_NED; is the EKF origin set?)")
             await self._wait_until(lambda: self._attitude is not None, deadline - self._clock(),
                                    "attitude (ATTITUDE)")
-            self._spawn("mission", self._mission_watch())
+            self._spawn("mission", self._mission_sync())
         except BaseException:
             await self.close()
             raise
@@ -393,6 +395,8 @@ class MavsdkVehicle:
         self._spawn("landed", self._pump(tel.subscribe_landed_state(), self._on_landed))
         self._spawn("distance", self._pump(tel.subscribe_distance_sensor(), self._on_distance))
         self._spawn("progress", self._pump(self._mission.subscribe_mission_progress(), self._on_progress))
+        self._spawn("mission-current", self._pump(direct.subscribe_message("MISSION_CURRENT"),
+                                                  self._on_mission_current))
         self._spawn("link", self._link_watch())
 
     async def _pump(self, stream: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
@@ -478,12 +482,24 @@ class MavsdkVehicle:
         self._range.set(Range(now, float(m), valid))
 
     def _on_progress(self, p: Any) -> None:
-        self._progress_total = int(p.total)
-        self._check_mission_total(self._progress_total)
         if p.current != self._mission_current:
             self._mission_current = int(p.current)
             log.info("mission item %d%s", self._mission_current, " (RTL)" if self._current_is_rtl() else "")
             self._publish(self._clock())
+        if not self._mission_agrees():
+            self._mission_dirty.set()
+
+    def _on_mission_current(self, msg: Any) -> None:
+        """MISSION_CURRENT.total is the autopilot's own item count (MAVSDK's progress total is only the
+        size of MAVSDK's own last download, so it cannot show a mission uploaded by someone else)."""
+        if msg.system_id != self._sysid:
+            return
+        total = int(json.loads(msg.fields_json).get("total", 0))
+        if total == 0:
+            return  # "not supported" (the extension field left out), and ArduPilot's "home only": no evidence
+        self._progress_total = 0 if total == MISSION_TOTAL_NONE else total
+        if not self._mission_agrees():
+            self._mission_dirty.set()
 
     def expected_progress_total(self, items: int) -> int:
         """The mission progress total the autopilot reports for a mission of `items` downloaded items:
@@ -492,35 +508,15 @@ class MavsdkVehicle:
             return items
         return max(items - 1, 0)
 
-    def _check_mission_total(self, total: int) -> None:
-        """A mission uploaded after connect (by another ground station) shows as a progress total that
-        differs from the downloaded mission: download it again, in the background, once per new total."""
-        if self._mission_lock.locked() or self._closed:
-            return  # a download is under way; refresh_mission() checks again when it ends
-        if self._mission_items is not None and total == self.expected_progress_total(self._mission_items):
-            self._mission_reload_for = None
-            return
-        if total == self._mission_reload_for or (self._mission_reload is not None and not self._mission_reload.done()):
-            return
-        self._mission_reload_for = total
-        log.info("mission progress counts %d items, the downloaded mission %s: downloading it again", total,
-                 "none" if self._mission_items is None else self.expected_progress_total(self._mission_items))
-        self._mission_reload = self._spawn("mission-reload", self._reload_mission())
-
-    async def _reload_mission(self) -> None:
-        """Download until the mission agrees with the newest progress total. A total that still
-        disagrees after a good download is left alone (until it changes); a failed download is retried
-        after 1 s, at most MISSION_RETRIES times."""
-        for _ in range(MISSION_RETRIES):
-            target = self._mission_reload_for
-            if not await self.refresh_mission():
-                await asyncio.sleep(1.0)
-                continue
-            latest = self._progress_total
-            if latest is None or latest == target or self._mission_items is None or \
-                    latest == self.expected_progress_total(self._mission_items):
-                return
-            self._mission_reload_for = latest  # the mission changed again during the download
+    def _mission_agrees(self) -> bool:
+        """The downloaded mission is the autopilot's: its size matches the progress total and it holds
+        the current item. Either check failing means a mission was uploaded after the last download."""
+        if self._mission_items is None:
+            return False
+        if self._progress_total is not None and \
+                self._progress_total != self.expected_progress_total(self._mission_items):
+            return False
+        return self._mission_current <= 0 or self._mission_current in self._mission_commands
 
     def _current_is_rtl(self) -> bool:
         return self._mission_commands.get(self._mission_current) == MAV_CMD_NAV_RETURN_TO_LAUNCH
@@ -554,11 +550,33 @@ class MavsdkVehicle:
             return "link to the autopilot lost: no HEARTBEAT yet"
         return f"link to the autopilot lost: no HEARTBEAT for {age:.1f} s"
 
-    async def _mission_watch(self) -> None:
-        """Download the mission now and whenever the autopilot says it changed."""
-        await self.refresh_mission()
-        async for _changed in self._mission.subscribe_mission_changed():
-            await self.refresh_mission()
+    async def _mission_sync(self) -> None:
+        """Keep the downloaded mission in step with the autopilot's, in one task: download at connect,
+        when MAVSDK reports the mission changed, and whenever the progress disagrees with the download
+        (see _mission_agrees). A download that fails, or still disagrees (it raced an upload), is retried
+        with a growing pause, MISSION_RETRIES times; after that only a new progress report retries."""
+        self._spawn("mission-changed", self._pump(self._mission.subscribe_mission_changed(),
+                                                  lambda _changed: self._mission_dirty.set()))
+        self._mission_dirty.set()
+        failures = 0
+        while True:
+            await self._mission_dirty.wait()
+            self._mission_dirty.clear()
+            if await self.refresh_mission() and self._mission_agrees():
+                self._mission_dirty.clear()  # progress seen during the download agrees with it
+                failures = 0
+                continue
+            failures += 1
+            log.info("mission download %d disagrees with the progress (total %s, item %d, downloaded %s)",
+                     failures, self._progress_total, self._mission_current, self._mission_items)
+            if failures > MISSION_RETRIES:
+                if failures == MISSION_RETRIES + 1:
+                    log.warning("the mission still disagrees with the progress (total %s, item %d) after %d "
+                                "downloads: waiting for the next change", self._progress_total,
+                                self._mission_current, failures)
+                continue
+            await asyncio.sleep(min(0.5 * 2 ** (failures - 1), 4.0))
+            self._mission_dirty.set()
 
     async def refresh_mission(self) -> bool:
         """Download the mission (MissionRaw); False (logged) when the download fails."""
@@ -574,8 +592,6 @@ class MavsdkVehicle:
         rtl = sorted(s for s, c in self._mission_commands.items() if c == MAV_CMD_NAV_RETURN_TO_LAUNCH)
         log.info("mission: %d items, RTL at %s", len(self._mission_commands), rtl or "none")
         self._publish(self._clock())
-        if self._progress_total is not None:  # a change reported while this download ran
-            self._check_mission_total(self._progress_total)
         return True
 
     @property
