@@ -108,8 +108,10 @@ class ControlConfig(Section):
     align_threshold_max_m: float = P(0.12, "the relaxed alignment threshold never exceeds this", "m", gt=0.0, le=2.0)
     align_frames: int = P(8, "consecutive aligned frames needed to start the final descent", "count", ge=1, le=200)
     visual_below_hold: bool = P(True, "keep visual guidance below the hold height while keyframes allow it", "")
-    final_pause_m: float = P(0.0, "in the final descent the vehicle stops descending while its horizontal error exceeds this (a gust pushed it off), and goes on once back (0 disables; 0.1 measured worse on turf in 7/12 wind)", "m", ge=0.0, le=2.0)
-    final_pause_max_s: float = P(8.0, "the final descent pauses for at most this long in all, then goes down regardless", "s", ge=0.0, le=120.0)
+    touchdown_gate_height_m: float = P(0.35, "the final descent stops at this height and, still under visual control, waits for a moment when the vehicle is on the spot and not moving off it (a gust lull), then drops (0 disables: straight down at final_descent_speed_m_s)", "m", ge=0.0, le=2.0)
+    touchdown_gate_m: float = P(0.05, "the drop starts when the horizontal error, and the error predicted at touchdown from the vehicle's velocity, are both below this (it grows with the wait, every align_relax_s by itself)", "m", gt=0.0, le=1.0)
+    touchdown_speed_m_s: float = P(0.8, "descent speed of the drop from the gate height to the ground", "m/s", gt=0.0, le=3.0)
+    touchdown_wait_max_s: float = P(20.0, "the vehicle waits at the gate height at most this long, then lands regardless", "s", ge=0.0, le=120.0)
     final_visual_min_m: float = P(0.25, "visual guidance ends at this height; below it the descent is blind", "m", ge=0.0, le=5.0)
     height_kp: float = P(1.0, "height hold gain", "1/s", ge=0.0, le=10.0)
     return_speed_m_s: float = P(2.0, "speed of the RETURN leg flown on the state estimate", "m/s", gt=0.0, le=15.0)
@@ -254,6 +256,9 @@ class Config(Section):
             raise ValueError("control.hold_height_m must be below teach.top_m")
         if c.final_visual_min_m > c.hold_height_m:
             raise ValueError("control.final_visual_min_m must not exceed control.hold_height_m")
+        if c.touchdown_gate_height_m > 0.0 and not c.final_visual_min_m < c.touchdown_gate_height_m < c.hold_height_m:
+            raise ValueError("control.touchdown_gate_height_m must lie between control.final_visual_min_m and "
+                             "control.hold_height_m (the wait needs vision), or be 0")
         if self.safety.recovery_ceiling_m <= c.landing_start_height_m:
             raise ValueError("safety.recovery_ceiling_m must be above control.landing_start_height_m")
         if self.rangefinder.min_m >= self.rangefinder.max_m:

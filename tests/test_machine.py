@@ -18,6 +18,7 @@ from companion.landing.machine import (
     LandingMachine,
     LandingState,
     Row,
+    Setpoint,
     keyframe_order,
 )
 from companion.teach.model import KeyframeInfo, TeachSummary
@@ -298,24 +299,101 @@ def test_the_apps_step_aware_height_overrides_the_rangefinder() -> None:
     assert out.state is S.HOLD_1M
 
 
-def test_final_descent_pauses_while_a_gust_has_pushed_the_vehicle_off() -> None:
-    cfg = Config(control=ControlConfig(final_pause_m=0.1))
+def final_at_gate() -> LandingMachine:
+    """A machine in FINAL_DESCENT whose estimate is on the spot (a fix at t=100)."""
+    m = machine_in(S.FINAL_DESCENT)
+    m._final_t = 100.0
+    return m
+
+
+def test_final_descent_goes_down_at_its_speed_above_the_touchdown_gate() -> None:
+    m = final_at_gate()
+    out = m.step(inp(100.1, h=0.6, vehicle=vs(100.1, h=0.6)))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(CFG.control.final_descent_speed_m_s)
+
+
+def test_touchdown_gate_waits_while_the_vehicle_is_off_the_spot_and_drops_on_it() -> None:
+    c = CFG.control
+    m = final_at_gate()
+    gate = c.touchdown_gate_height_m
+    # a gust has pushed the vehicle 0.2 m north: at the gate height it holds the height and corrects
+    out = m.step(inp(100.1, h=gate, vehicle=vs(100.1, h=gate, ne=(0.2, 0.0))))
+    assert out.state is S.FINAL_DESCENT and out.setpoint is not None
+    assert out.setpoint.down == pytest.approx(0.0, abs=1e-6) and out.setpoint.north < 0.0
+    # back on the spot but still swinging through it at 0.4 m/s: the touchdown would miss, so no drop
+    out = m.step(inp(100.2, h=gate, vehicle=vs(100.2, h=gate, ne=(0.01, 0.0), vel=(-0.4, 0.0, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(0.0, abs=1e-6)
+    # on the spot and steady: the drop starts, and it is said
+    out = m.step(inp(100.3, h=gate, vehicle=vs(100.3, h=gate, ne=(0.01, 0.0), vel=(0.01, 0.0, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(c.touchdown_speed_m_s)
+    assert any("PL touchdown: on the spot" in text for _, text in out.messages)
+    # once dropping it goes on down, even if pushed again (a drop is not taken back near the ground)
+    out = m.step(inp(100.4, h=gate - 0.05, vehicle=vs(100.4, h=gate - 0.05, ne=(0.2, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(c.touchdown_speed_m_s)
+    out = m.step(inp(100.5, h=0.2, vehicle=vs(100.5, h=0.2, ne=(0.2, 0.0))))
+    assert out.setpoint is not None and (out.setpoint.north, out.setpoint.east) == (0.0, 0.0)
+    assert out.setpoint.down == pytest.approx(c.touchdown_speed_m_s)
+
+
+def test_touchdown_gate_lands_anyway_after_its_longest_wait() -> None:
+    c = CFG.control
+    m = final_at_gate()
+    gate, t = c.touchdown_gate_height_m, 100.0
+    said: list[str] = []
+
+    def step(t: float) -> Setpoint | None:
+        out = m.step(inp(t, h=gate, vehicle=vs(t, h=gate, ne=(0.3, 0.0)), vision=fix(t, dx=0.3, kf=1, h=gate)))
+        said.extend(text for _, text in out.messages)
+        return out.setpoint
+
+    while t < 100.0 + c.touchdown_wait_max_s - 0.5:  # 0.3 m off all along: more than the grown threshold
+        t += 0.1
+        sp = step(t)
+        assert sp is not None and sp.down == pytest.approx(0.0, abs=1e-6), t
+    while t < 100.0 + c.touchdown_wait_max_s + 0.5:
+        t += 0.1
+        sp = step(t)
+    assert sp is not None and sp.down == pytest.approx(c.touchdown_speed_m_s)
+    assert any("no lull in" in text for text in said)
+
+
+def test_touchdown_gate_threshold_grows_with_the_wait() -> None:
+    c = CFG.control
+    m = final_at_gate()
+    gate = c.touchdown_gate_height_m
+    off = 1.5 * c.touchdown_gate_m  # never within the first threshold, within it after one align_relax_s
+    sp = m.step(inp(100.1, h=gate, vehicle=vs(100.1, h=gate, ne=(off, 0.0)))).setpoint
+    assert sp is not None and sp.down == pytest.approx(0.0, abs=1e-6)
+    t = 100.1
+    while t < 100.0 + c.align_relax_s + 0.2:
+        t += 0.1
+        sp = m.step(inp(t, h=gate, vehicle=vs(t, h=gate, ne=(off, 0.0)), vision=fix(t, dx=off, kf=1, h=gate))).setpoint
+    assert sp is not None and sp.down == pytest.approx(c.touchdown_speed_m_s)
+
+
+def test_touchdown_gate_does_not_wait_blind() -> None:
+    c = CFG.control
+    m = final_at_gate()
+    gate = c.touchdown_gate_height_m
+    out = m.step(inp(100.1, h=gate, vehicle=vs(100.1, h=gate, ne=(0.2, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(0.0, abs=1e-6)
+    # the camera stops: hovering near the ground without a view is worse than landing now
+    out = m.step(inp(101.0, h=gate, vehicle=vs(101.0, h=gate, ne=(0.2, 0.0)), frame_t=100.1))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(c.touchdown_speed_m_s)
+    assert any("no view at the gate" in text for _, text in out.messages)
+
+
+def test_touchdown_gate_off_goes_straight_down() -> None:
+    cfg = Config(control=ControlConfig(touchdown_gate_height_m=0.0))
     m = LandingMachine(cfg)
     m.set_teach(teach())
     m.state, m.entered_at, m.takeover_at, m.guided_seen = S.FINAL_DESCENT, 100.0, 100.0, True
     m.step(inp(100.0, vision=fix(100.0)))
     m.state = S.FINAL_DESCENT
-    speed = CFG.control.final_descent_speed_m_s
-    out = m.step(inp(100.1, h=0.6, vehicle=vs(100.1, h=0.6)))
-    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
-    # the EKF (and so the estimate) moves 0.3 m: the descent stops, the correction goes on
-    out = m.step(inp(100.2, h=0.6, vehicle=vs(100.2, h=0.6, ne=(0.3, 0.0))))
-    assert out.state is S.FINAL_DESCENT and out.setpoint is not None
-    assert out.setpoint.down == 0.0 and out.setpoint.north < 0.0
-    out = m.step(inp(100.3, h=0.6, vehicle=vs(100.3, h=0.6, ne=(0.05, 0.0))))  # back within 10 cm
-    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
-    t = 100.3
-    while t < 100.3 + cfg.control.final_pause_max_s + 1.0:  # pushed off for good: it lands anyway
-        t += 0.1
-        out = m.step(inp(t, h=0.6, vehicle=vs(t, h=0.6, ne=(0.3, 0.0))))
-    assert out.setpoint is not None and out.setpoint.down == pytest.approx(speed)
+    out = m.step(inp(100.1, h=0.35, vehicle=vs(100.1, h=0.35, ne=(0.2, 0.0))))
+    assert out.setpoint is not None and out.setpoint.down == pytest.approx(cfg.control.final_descent_speed_m_s)
+
+
+def test_touchdown_gate_height_must_leave_room_for_vision() -> None:
+    with pytest.raises(ValueError, match="touchdown_gate_height_m"):
+        Config(control=ControlConfig(touchdown_gate_height_m=0.2))

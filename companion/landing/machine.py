@@ -42,6 +42,11 @@ S = LandingState
 #: States in which the app has control of the vehicle.
 ACTIVE = frozenset({S.RETURN, S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FINAL_DESCENT})
 RTL_MODES = frozenset({FlightMode.RTL, FlightMode.AUTO_RTL, FlightMode.SMART_RTL})
+#: the final descent counts as at the touchdown gate height within this margin above it (m)
+GATE_BAND_M = 0.05
+#: height gain of the approach to the touchdown gate height (1/s): it tapers the descent so that the
+#: vehicle's vertical lag does not carry it through the gate into the blind zone below
+GATE_APPROACH_KP = 2.0
 
 
 class Event(enum.Enum):
@@ -251,8 +256,9 @@ class LandingMachine:
         self._reset_landing()
         self._now = 0.0
         self._height: float | None = None
-        self._final_t: float | None = None  # last final-descent step, and its pauses so far (gusts)
-        self._final_paused_s = 0.0
+        self._final_t: float | None = None  # last final-descent step, its wait at the gate so far (gusts)
+        self._gate_wait_s = 0.0
+        self._dropping = False  # the touchdown gate opened: going down to the ground
         self._ekf_ne: F64 | None = None
 
     def _reset_landing(self) -> None:
@@ -345,7 +351,7 @@ class LandingMachine:
         tr = Transition(now, self.state, row.next, event, row.action, detail)
         self.state, self.entered_at = row.next, now
         if row.next is S.FINAL_DESCENT:
-            self._final_t, self._final_paused_s = None, 0.0
+            self._final_t, self._gate_wait_s, self._dropping = None, 0.0, False
         self.history.append(tr)
         out.transition = tr
         sev = Severity.WARNING if row.next is S.FALLBACK else Severity.INFO
@@ -596,24 +602,55 @@ class LandingMachine:
             out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
             return None, ""
         h = self._height if self._height is not None else 0.0
+        down = c.touchdown_speed_m_s if self._dropping else c.final_descent_speed_m_s
         if self._near_ground(inp):
             # The last centimetres straight down: a horizontal command into the ground (integral and
             # disturbance terms grow while the vehicle cannot move) keeps ArduCopter's land detector
             # from ever seeing the touchdown, and the vehicle would sit armed with its motors running.
             self.pc.reset()
-            out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
+            out.setpoint = Setpoint(0.0, 0.0, down)
             return None, ""
         err = self.target() - pos
         vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))
-        down = c.final_descent_speed_m_s
         dt = 0.0 if self._final_t is None else max(0.0, inp.now - self._final_t)
         self._final_t = inp.now
-        if c.final_pause_m > 0.0 and float(np.hypot(*err)) > c.final_pause_m and \
-                self._final_paused_s < c.final_pause_max_s:
-            down = 0.0  # pushed off by a gust: hold the height until the position is back
-            self._final_paused_s += dt
+        gate_h = c.touchdown_gate_height_m
+        if gate_h > 0.0 and not self._dropping:
+            down = height_hold(gate_h, h, GATE_APPROACH_KP, c.final_descent_speed_m_s)
+            if h <= gate_h + GATE_BAND_M:
+                opened, why = self._touchdown_gate(inp, err, h)
+                if opened:
+                    self._dropping, down = True, c.touchdown_speed_m_s
+                    out.messages.append((Severity.INFO, f"PL touchdown: {why}"))
+                else:
+                    self._gate_wait_s += dt  # wait at the gate height for a lull, still under visual control
         out.setpoint = Setpoint(float(vel[0]), float(vel[1]), down)
         return None, ""
+
+    def _touchdown_gate(self, inp: Inputs, err: F64, h: float) -> tuple[bool, str]:
+        """Open the gate when the vehicle is on the spot and will still be there at touchdown: the error,
+        and the error predicted from the velocity over the drop (plus the autopilot's response delay),
+        both below touchdown_gate_m (growing with the wait, as the alignment threshold does), on a recent
+        fix. In gusts the hold swings back and forth across the
+        spot; dropping on any moment lands wherever the swing is, dropping on a lull lands on the spot."""
+        c = self.cfg.control
+        if self._gate_wait_s >= c.touchdown_wait_max_s:
+            return True, f"no lull in {self._gate_wait_s:.1f} s, landing anyway (error {float(np.hypot(*err)):.2f} m)"
+        sf = self.cfg.safety
+        judged = self.bias.judgement(inp.now, sf.recently_lost_s, sf.fix_timeout_s)
+        if judged is Judgement.LOST or inp.frame_t is None or inp.now - inp.frame_t > sf.camera_timeout_s:
+            return True, "no view at the gate, landing now"  # never hover blind near the ground
+        if judged is not Judgement.FOUND:
+            return False, ""
+        ground = self.teach.keyframes[0].height_m if self.teach is not None else 0.0
+        v = self._velocity(inp)
+        tau = max(h - ground, 0.0) / c.touchdown_speed_m_s + c.response_delay_s
+        miss = -err + (v * tau if v is not None else 0.0)
+        e, m = float(np.hypot(*err)), float(np.hypot(*miss))
+        thr = c.touchdown_gate_m * (1.0 + self._gate_wait_s / c.align_relax_s)  # no lull: take the best there is
+        if e < thr and m < thr:
+            return True, f"on the spot after {self._gate_wait_s:.1f} s (error {e:.2f} m, predicted {m:.2f} m)"
+        return False, ""
 
     def _near_ground(self, inp: Inputs) -> bool:
         """Final descent below the last visual height, or inside the rangefinder's dead zone near the ground."""
