@@ -44,7 +44,7 @@ def plan(trials: int, out: Path, data: Path | None = None) -> list[TrialSpec]:
 def analyse(results: list[dict[str, Any]], out: Path) -> Report:
     groups = by_group(results)
     cols = ["environment", "ground photograph", "wind/gust (m/s)", "trials", "landed", "mean (cm)", "std (cm)",
-            "max (cm)", "≤ 10 cm", "fallbacks", "plain RTL mean (cm)", "plain RTL std (cm)",
+            "max (cm)", "≤ 10 cm", "fallbacks", "final descent (s)", "plain RTL mean (cm)", "plain RTL std (cm)",
             "thesis PL mean ± std (cm, n)", "thesis state estimate (cm, n)"]
     rows: list[list[Any]] = []
     summary: dict[str, Any] = {"environments": {}}
@@ -55,7 +55,8 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
         rows.append([env.thesis_name, f"`{env.texture}`", f"{env.wind_m_s:g}/{env.gust_m_s:g}", len(rs), len(e),
                      100 * mean(e), 100 * std(e), 100 * max(e) if e else math.nan,
                      f"{100 * share(x <= 0.10 for x in e):.0f} %" if e else "–",
-                     sum("FALLBACK" in r.get("states", []) for r in rs), 100 * mean(b), 100 * std(b),
+                     sum("FALLBACK" in r.get("states", []) for r in rs), mean(final_descent_s(r) for r in rs),
+                     100 * mean(b), 100 * std(b),
                      f"{env.thesis_mean_cm:.0f} ± {env.thesis_std_cm:.0f} ({env.thesis_trials})",
                      f"{se[1]:.0f} ± {se[2]:.0f} ({se[0]})" if se else "–"])
         summary["environments"][env.key] = {
@@ -77,6 +78,8 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
              f"Target: mean ≤ {100 * TARGET_MEAN_M:.0f} cm in every environment with plain RTL ≥ "
              f"{TARGET_BASELINE_M:g} m: {'met' if summary['all_mean_targets_met'] else 'NOT met'} for the precision "
              f"landing, {'met' if summary['all_baseline_targets_met'] else 'not met'} for the baseline.",
+             "Final descent: from the 1 m hold to touchdown, including the wait at the touchdown gate (0.35 m) "
+             "for a lull in the gusts (docs/install.md, 'Touchdown in gusts').",
              "The thesis' state-estimate landings were flown in 2 m/s wind without gusts; our plain-RTL baseline is "
              "flown in exactly the same wind and with the same GPS/EKF error as each precision landing."]
     thesis = ("| Method | Environment | Trials | Accuracy (cm) | Std (cm) | Wind (m/s) | Max gust (m/s) |\n"
@@ -86,6 +89,14 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
               "\n".join(f"| State Estimate | {next(e.thesis_name for e in ENVIRONMENTS if e.key == k)} | {v[0]} | "
                         f"{v[1]:.0f} | {v[2]:.0f} | {v[3]:g} | {v[4]:g} |" for k, v in THESIS_STATE_ESTIMATE.items()))
     return Report(NAME, TITLE, cols, rows, summary, tcols, trows, plots, notes, thesis)
+
+
+def final_descent_s(r: dict[str, Any]) -> float | None:
+    """Seconds from the start of the final descent to touchdown (the touchdown gate's wait included)."""
+    tr = r.get("transitions", [])
+    start = [t["t"] for t in tr if t.get("to") == "FINAL_DESCENT"]
+    end = [t["t"] for t in tr if t.get("to") == "LANDED"]
+    return end[-1] - start[-1] if start and end and end[-1] >= start[-1] else None
 
 
 def _plot_bars(summary: dict[str, Any], path: Path) -> Path:
