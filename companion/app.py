@@ -404,11 +404,8 @@ class App:
             self._chain_task = asyncio.get_running_loop().create_task(self._finish_teach(teach), name="teach-chain")
 
     async def _finish_teach(self, teach: TeachSession) -> None:
-        store = self.store
-        assert store is not None
         try:
             summary = await asyncio.to_thread(teach.finish)
-            _, feats = await asyncio.to_thread(load_summary, store)
         except (CompanionError, ValueError) as e:
             log.error("teach chain failed: %s", e)
             if self.teach is teach:
@@ -418,8 +415,7 @@ class App:
             return
         if self.teach is not teach:  # cleared meanwhile
             return
-        self.features = feats
-        self.machine.set_teach(summary)
+        self.machine.set_teach(summary)  # the features from provisional() stand: the chain moves anchors only
         ok = sum(1 for lk in teach.links if lk.ok)
         await self._say(Severity.INFO, f"PL teach done: {teach.count} keyframes, {ok}/{len(teach.links)} chained, "
                                        f"learnability {summary.learnability:.2f}")

@@ -77,8 +77,18 @@ def test_store_round_trip_and_resume(tmp_path: Path) -> None:
     ref = _kf(1, 1.25)
     assert np.array_equal(kfs[1].image, ref.image) and np.array_equal(kfs[1].descriptors, ref.descriptors)
     assert np.array_equal(kfs[1].ground, ref.ground)
-    s2.update_anchor(2, 0.5, -0.25, True)
+    s2.update_anchors([(2, 0.5, -0.25, True)])
     assert s2.load()[2].info.anchor_n == 0.5
+
+
+def _flip_byte(p: Path, column: str, at: int, where: str = "") -> None:
+    """Corrupt one byte of a stored keyframe blob behind the store's back."""
+    conn = sqlite3.connect(p)
+    blob = bytearray(conn.execute(f"SELECT {column} FROM keyframes {where}").fetchone()[0])
+    blob[at] ^= 0xFF
+    conn.execute(f"UPDATE keyframes SET {column} = ? {where}", (bytes(blob),))
+    conn.commit()
+    conn.close()
 
 
 def test_store_updates_anchors_in_one_transaction_or_not_at_all(tmp_path: Path) -> None:
@@ -98,14 +108,9 @@ def test_store_updates_anchors_in_one_transaction_or_not_at_all(tmp_path: Path) 
         s.update_anchors([(1, float("nan"), 0.0, True)])
     assert s.load()[1].info.anchor_n == 0.1
     s.close()
-    conn = sqlite3.connect(p)  # a corrupt row is not silently re-hashed
-    blob = bytearray(conn.execute("SELECT px FROM keyframes WHERE idx = 2").fetchone()[0])
-    blob[0] ^= 0xFF
-    conn.execute("UPDATE keyframes SET px = ? WHERE idx = 2", (bytes(blob),))
-    conn.commit()
-    conn.close()
+    _flip_byte(p, "px", 0, "WHERE idx = 2")  # a corrupt row is not silently re-hashed
     with pytest.raises(StoreError, match="checksum"):
-        KeyframeStore.open(p, "cal1").update_anchor(2, 0.0, 0.0, True)
+        KeyframeStore.open(p, "cal1").update_anchors([(2, 0.0, 0.0, True)])
 
 
 def test_store_refuses_foreign_calibration(tmp_path: Path) -> None:
@@ -120,12 +125,7 @@ def test_store_refuses_corruption(tmp_path: Path) -> None:
     s = KeyframeStore.create(p, "cal1", "f")
     s.add(_kf(0, 0.25))
     s.close()
-    conn = sqlite3.connect(p)
-    blob = bytearray(conn.execute("SELECT desc FROM keyframes").fetchone()[0])
-    blob[3] ^= 0xFF
-    conn.execute("UPDATE keyframes SET desc = ?", (bytes(blob),))
-    conn.commit()
-    conn.close()
+    _flip_byte(p, "desc", 3)
     with pytest.raises(StoreError, match="checksum"):
         KeyframeStore.open(p, "cal1").load()
 

@@ -217,9 +217,7 @@ class MavsdkVehicle:
         self._attitude: Attitude | None = None
         self._home: Ned | None = None
         self._mission_current = -1
-        self._mission_commands: dict[int, int] = {}
-        self._mission_items: int | None = None  # items in the last download (None: none yet)
-        self._mission_lock = asyncio.Lock()
+        self._mission_commands: dict[int, int] | None = None  # by seq, from the last download (None: none yet)
         self._mission_dirty = asyncio.Event()  # the mission may have changed: download it (again)
         self._progress_total: int | None = None  # the newest MISSION_CURRENT.total (None: not seen yet)
         self._last_heartbeat_t = -math.inf
@@ -511,15 +509,15 @@ class MavsdkVehicle:
     def _mission_agrees(self) -> bool:
         """The downloaded mission is the autopilot's: its size matches the progress total and it holds
         the current item. Either check failing means a mission was uploaded after the last download."""
-        if self._mission_items is None:
+        if self._mission_commands is None:
             return False
         if self._progress_total is not None and \
-                self._progress_total != self.expected_progress_total(self._mission_items):
+                self._progress_total != self.expected_progress_total(len(self._mission_commands)):
             return False
         return self._mission_current <= 0 or self._mission_current in self._mission_commands
 
     def _current_is_rtl(self) -> bool:
-        return self._mission_commands.get(self._mission_current) == MAV_CMD_NAV_RETURN_TO_LAUNCH
+        return (self._mission_commands or {}).get(self._mission_current) == MAV_CMD_NAV_RETURN_TO_LAUNCH
 
     def _publish(self, now: float) -> None:
         self._tick.set(now)
@@ -568,7 +566,8 @@ class MavsdkVehicle:
                 continue
             failures += 1
             log.info("mission download %d disagrees with the progress (total %s, item %d, downloaded %s)",
-                     failures, self._progress_total, self._mission_current, self._mission_items)
+                     failures, self._progress_total, self._mission_current,
+                     None if self._mission_commands is None else len(self._mission_commands))
             if failures > MISSION_RETRIES:
                 if failures == MISSION_RETRIES + 1:
                     log.warning("the mission still disagrees with the progress (total %s, item %d) after %d "
@@ -580,15 +579,13 @@ class MavsdkVehicle:
 
     async def refresh_mission(self) -> bool:
         """Download the mission (MissionRaw); False (logged) when the download fails."""
-        async with self._mission_lock:
-            try:
-                items = await self._bounded("download the mission", self._mission.download_mission(),
-                                            self.config.mission_timeout_s)
-            except VehicleError as e:
-                log.warning("%s", e)
-                return False
-            self._mission_items = len(items)
-            self._mission_commands = {int(i.seq): int(i.command) for i in items}
+        try:
+            items = await self._bounded("download the mission", self._mission.download_mission(),
+                                        self.config.mission_timeout_s)
+        except VehicleError as e:
+            log.warning("%s", e)
+            return False
+        self._mission_commands = {int(i.seq): int(i.command) for i in items}
         rtl = sorted(s for s, c in self._mission_commands.items() if c == MAV_CMD_NAV_RETURN_TO_LAUNCH)
         log.info("mission: %d items, RTL at %s", len(self._mission_commands), rtl or "none")
         self._publish(self._clock())
@@ -597,7 +594,7 @@ class MavsdkVehicle:
     @property
     def mission_commands(self) -> dict[int, int]:
         """MAV_CMD of each mission item by sequence number (seq 0 is home on ArduPilot)."""
-        return dict(self._mission_commands)
+        return dict(self._mission_commands or {})
 
     # ------------------------------------------------------------------ bounded calls
 

@@ -631,8 +631,8 @@ class LandingMachine:
         """Open the gate when the vehicle is on the spot and will still be there at touchdown: the error,
         and the error predicted from the velocity over the drop (plus the autopilot's response delay),
         both below touchdown_gate_m (growing with the wait, as the alignment threshold does), on a recent
-        fix. In gusts the hold swings back and forth across the
-        spot; dropping on any moment lands wherever the swing is, dropping on a lull lands on the spot."""
+        fix. In gusts the hold swings back and forth across the spot; dropping on any moment lands
+        wherever the swing is, dropping on a lull lands on the spot."""
         c = self.cfg.control
         if self._gate_wait_s >= c.touchdown_wait_max_s:
             return True, f"no lull in {self._gate_wait_s:.1f} s, landing anyway (error {float(np.hypot(*err)):.2f} m)"

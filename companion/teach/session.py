@@ -128,9 +128,12 @@ class TeachSession:
         a = kfs[0].info
         infos = tuple(replace(k.info, anchor_n=k.info.north - a.north, anchor_e=k.info.east - a.east, chained=False)
                       for k in kfs)
-        gn, ge = self.ground_ne if self.ground_ne is not None else (a.north, a.east)
-        summary = TeachSummary(infos, gn - a.north, ge - a.east, 1.0)
-        return summary, {k.info.index: to_features(k) for k in kfs}
+        return TeachSummary(infos, *self._target(a), 1.0), {k.info.index: to_features(k) for k in kfs}
+
+    def _target(self, anchor: KeyframeInfo) -> tuple[float, float]:
+        """The takeoff point relative to the anchor's nadir (the anchor's own position if none was set)."""
+        gn, ge = self.ground_ne if self.ground_ne is not None else (anchor.north, anchor.east)
+        return gn - anchor.north, ge - anchor.east
 
     def finish(self) -> TeachSummary:
         """Chain the keyframes to the anchor, score learnability, mark the store complete."""
@@ -153,14 +156,12 @@ class TeachSession:
             self.store.update_anchors([(kf.info.index, an, ae, ok)
                                        for kf, (an, ae, ok) in zip(kfs, offsets, strict=True)])
             kfs = self.store.load()
-        a = kfs[0].info
-        gn, ge = self.ground_ne if self.ground_ne is not None else (a.north, a.east)
         low = [q for q, k in zip(self.quality, kfs, strict=False) if k.info.height_m <= 2.0] or self.quality or [0.0]
         linkq = [lk.consensus if lk.ok else 0.0 for lk in self.links] or [1.0]
         score = 0.5 * float(np.mean(low)) + 0.5 * float(np.mean(linkq))
         self.store.set_meta("learnability", f"{score:.4f}")
         self.store.set_meta("complete", "1")
-        self.summary = TeachSummary(tuple(k.info for k in kfs), gn - a.north, ge - a.east, score)
+        self.summary = TeachSummary(tuple(k.info for k in kfs), *self._target(kfs[0].info), score)
         return self.summary
 
 

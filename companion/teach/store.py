@@ -142,12 +142,9 @@ class KeyframeStore:
         self._conn.execute("INSERT OR REPLACE INTO keyframes VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                            (kf.info.index, info_json, *blobs, _checksum(info_json, blobs)))
 
-    def update_anchor(self, index: int, anchor_n: float, anchor_e: float, chained: bool) -> None:
-        """Record a keyframe's chained offset from the ground anchor (recomputes its checksum)."""
-        self.update_anchors([(index, anchor_n, anchor_e, chained)])
-
     def update_anchors(self, anchors: list[tuple[int, float, float, bool]]) -> None:
-        """Record chained offsets (index, north, east, chained) of several keyframes in one transaction.
+        """Record chained offsets from the ground anchor (index, north, east, chained) of keyframes, in one
+        transaction (their checksums recomputed).
 
         Only the metadata changes: the stored blobs are checked and re-hashed, not decoded."""
         self._conn.execute("BEGIN IMMEDIATE")
