@@ -11,7 +11,7 @@ import pytest
 
 from companion.geometry import r_world_cam
 from companion.sim.render import Renderer, SensorEffects
-from companion.sim.world import LayerSpec, World, WorldError, WorldSpec, bake_surface, parse_world
+from companion.sim.world import SKY_GREY, LayerSpec, World, WorldError, WorldSpec, bake_surface, parse_world
 from companion.vision.camera import load_camera
 from companion.vision.undistort import Undistorter
 
@@ -184,6 +184,24 @@ def test_ground_pipeline_matches_per_point_sampling(fisheye) -> None:
         got = img[vv[pick][ok], uu[pick][ok]].astype(int)
         close = np.abs(got - want) <= 1  # rounding; a level boundary a hair away may flip a pixel
         assert close.mean() > 0.995, (pos, close.mean())
+
+
+def test_rays_that_miss_the_ground_see_the_sky(fisheye) -> None:
+    # tilted 17°, the 185° lens sees past the horizon: rays pointing up show the sky grey exactly, rays
+    # a hair below the horizon show ground (the sky is chosen per pixel, not per region)
+    w = World.default()
+    w.remove_object("van")
+    r = Renderer(fisheye, w, SensorEffects.none())
+    roll, pitch, yaw = 0.0, 0.3, 0.7
+    img = r.render([3.0, -2.0, -4.0], roll, pitch, yaw)
+    vv, uu = np.nonzero(fisheye.valid_mask())
+    rays, _ = fisheye.unproject(np.stack([uu, vv], 1).astype(np.float64))
+    dz = (rays @ r_world_cam(roll, pitch, yaw).T)[:, 2]
+    got = img[vv, uu]
+    up, near_ground = dz < -1e-4, (dz > 1e-3) & (dz < 0.2)
+    assert up.sum() > 5000 and near_ground.sum() > 5000
+    assert np.all(got[up] == SKY_GREY)
+    assert (got[near_ground] == SKY_GREY).mean() < 0.02
 
 
 def test_box_is_painted_where_rays_hit_it(fisheye) -> None:

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.geometry import R_BODY_CAM, r_world_cam
-from companion.sim.world import Box, MipAtlas, Patch, World
+from companion.sim.world import Box, Patch, World
 from companion.vision.camera import CameraModel, calibration_hash
 
 U8 = NDArray[np.uint8]
@@ -40,11 +40,11 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-SKY_GREY = 232  #: grey level of rays that never meet the ground (bright, nearly saturated sky)
 _COLS = 1024  #: width of the packed per-pixel arrays
 _TILE = 16  #: lens pixels are packed tile by tile (tiles of _TILE × _TILE pixels)
 _CHUNK_ROWS = 32  #: packed rows per pipeline chunk (its temporaries stay in the L2 cache)
-_EPS_DZ = 1e-5  #: rays whose downward component is at most this never meet the ground (sky)
+_EB_OFFSET = 100  #: offset of the footprint's exponent byte (positive footprints: e + 100 >= 157)
+_EB_SKY_MAX = 256 - _EB_OFFSET  #: ... and negative ones (rays that miss the ground) at most this
 _BANK_PAD = 1 << 16  #: range of the random offset into the noise bank
 
 
@@ -149,7 +149,7 @@ class Renderer:
         """This renderer's work buffers and, per chunk, the views the pipeline works on."""
         if not hasattr(self, "_buf"):
             c = (min(_CHUNK_ROWS, self._rows), _COLS)
-            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("dz", "u", "q", "fl", "x", "y")}
+            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("u", "qx", "qy", "fl", "x", "y")}
             buf.update({k: np.empty(c, np.uint8) for k in ("eb", "site", "det")})
             buf["ls"] = np.empty(c, np.int32)
             buf["sig"] = np.empty(c, np.uint8)
@@ -160,71 +160,81 @@ class Renderer:
             for r0 in range(0, self._rows, _CHUNK_ROWS):
                 r1 = min(r0 + _CHUNK_ROWS, self._rows)
                 m = r1 - r0
-                xy = tuple((buf[k][:m], buf[k][:m].view(np.int32)) for k in ("x", "y"))
-                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], pre["z"][r0:r1],
-                               buf["out"][r0:r1], *(buf[k][:m] for k in ("dz", "u", "q", "fl", "eb", "ls")), xy,
-                               buf["site"][:m], buf["det"][:m]))
+                axes = tuple((buf[q][:m], buf[k][:m], buf[k][:m].view(np.int32)) for q, k in (("qx", "x"), ("qy", "y")))
+                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1],
+                               *(buf[k][:m] for k in ("u", "fl", "eb", "ls")), axes, buf["site"][:m], buf["det"][:m]))
             buf["chunks"] = chunks
             self._buf = buf
         return self._buf
 
-    def _layer_maps(self, R: F64, pos: F64, h: float) -> list[tuple[MipAtlas, NDArray[np.int32], tuple[Any, ...]]]:
-        """Per layer: atlas, level-scale table and, per axis, (numerator row a, period P, c1, c0).
+    def _layer_maps(self, R: F64, pos: F64, h: float) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        """Per layer: atlas, level-scale table and, per axis, how its period coordinate q is made and
+        then (period P, c1, c0) of the atlas coordinate X = 2^-L · (P·frac(q) + c1) + c0 (see MipAtlas).
 
-        Texture fraction f = frac(q) with q = (a · ray) / (r_z · ray); atlas coordinate
-        X = 2^-L · (P·f + c1) + c0 (see MipAtlas)."""
+        Site: q = (a · ray) / (r_z · ray), given as the row a. Detail: its axes are the site's, so its q
+        is affine in the site's, q_d = s·q + o, given as (s, o) (one operation instead of two)."""
         w = self.world
         r_n, r_e, r_z = R[0], R[1], R[2]  # rows: world components of a camera ray
         pn, pe = float(pos[0]), float(pos[1])
-        out = []
-        for atlas, g, origin, shift in ((w.site, w.site_gsd, w.site_origin, 0),
-                                        (w.detail, w.detail_gsd, w.detail_origin, w.detail_shift)):
+        frac = []
+        for atlas, g, origin in ((w.site, w.site_gsd, w.site_origin), (w.detail, w.detail_gsd, w.detail_origin)):
             # the camera's own period fraction, wrapped in float64 (keeps float32 precision far from 0)
             fx = (pe / g + origin[0]) / atlas.px
             fy = (-pn / g + origin[1]) / atlas.py
-            fx, fy = fx - math.floor(fx), fy - math.floor(fy)
-            ax = fx * r_z + (h / (g * atlas.px)) * r_e
-            ay = fy * r_z - (h / (g * atlas.py)) * r_n
-            out.append((atlas, atlas.scale_lut(shift),
-                        ((ax, float(atlas.px), atlas.cx1, atlas.cx0), (ay, float(atlas.py), atlas.cy1, atlas.cy0))))
-        return out
+            frac.append((fx - math.floor(fx), fy - math.floor(fy)))
+        (sx, sy), (dx, dy) = frac
+        s_at, d_at = w.site, w.detail
+        g = w.site_gsd
+        site_axes = ((sx * r_z + (h / (g * s_at.px)) * r_e, float(s_at.px), s_at.cx1, s_at.cx0),
+                     (sy * r_z - (h / (g * s_at.py)) * r_n, float(s_at.py), s_at.cy1, s_at.cy0))
+        kx = (g * s_at.px) / (w.detail_gsd * d_at.px)
+        ky = (g * s_at.py) / (w.detail_gsd * d_at.py)
+        det_axes = (((kx, dx - kx * sx), float(d_at.px), d_at.cx1, d_at.cx0),
+                    ((ky, dy - ky * sy), float(d_at.py), d_at.cy1, d_at.cy0))
+        return ((s_at, s_at.scale_lut(0, _EB_OFFSET, _EB_SKY_MAX), site_axes),
+                (d_at, d_at.scale_lut(w.detail_shift, _EB_OFFSET, _EB_SKY_MAX), det_axes))
 
     def _ground(self, R: F64, pos: F64, h: float) -> U8:
-        """Ground (site × detail) grey values of the packed lens pixels.
+        """Ground (site × detail) grey values of the packed lens pixels, sky where rays miss the ground.
 
         Rays are used in the chart p = (x/z, y/z) of the camera frame (any linear form of a ray divided
         by z is affine in p, so every per-pixel linear form is one `cv2.addWeighted`); ratios of two
-        forms, which is all the ground intersection needs, do not depend on that scaling."""
-        pre = self._pre
+        forms, which is all the ground intersection needs, do not depend on that scaling.
+
+        The footprint carries the sign of the ray's downward component d_z: k·u·|u|·alpha/(z·|z|) with
+        u = z/d_z. Its float bits, read as an int32 and scaled by 2^-23 with the offset _EB_OFFSET − 0.5,
+        give in one saturating conversion the exponent e + _EB_OFFSET for a positive footprint (e is at
+        least 57 for any real one) and at most 156 for a negative one (the int32 of a negative float
+        is its magnitude's bits − 2^31). The level table sends the negative ones to MipAtlas.LIMIT_LEVEL:
+        subtracting that from the exponent of the atlas coordinate lands on the atlas' limit point,
+        filled with the sky (site) and with the neutral 128 (detail), so the sky costs no extra pass."""
         b = self._buffers()
-        layers = self._layer_maps(R, pos, h)
+        (site_at, site_lut, site_axes), (det_at, det_lut, det_axes) = self._layer_maps(R, pos, h)
         c = R[2]
         k = h / self.world.site_gsd * 2.0**self.lod_bias
-        tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
-        sky_chunks = pre["chunk_theta_max"] + tilt >= math.acos(_EPS_DZ) - 1e-3
-        out = b["out"]
-        for ci, (px, py, beta, z, oc, wz, u, q, fl, eb, ls, xy, site, det) in enumerate(b["chunks"]):
-            # u = z / dz; footprint in site texels = alpha · h / dz² / g = k · u² · alpha / z²
-            cv2.addWeighted(px, c[0], py, c[1], c[2], dst=wz)
-            cv2.divide(1.0, wz, dst=u)
-            cv2.multiply(u, u, dst=q, scale=k)
-            cv2.multiply(q, beta, dst=q)
-            # biased float exponent of the footprint: its bits / 2^23, rounded down
-            cv2.convertScaleAbs(q.view(np.int32), dst=eb, alpha=2.0**-23, beta=-0.5)
-            for (atlas, lut, axes), dst in zip(layers, (site, det), strict=True):
-                cv2.LUT(eb, lut, dst=ls)  # L << 23 per pixel
-                for (a, period, c1, c0), (X, Xi) in zip(axes, xy, strict=True):
-                    cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
-                    cv2.multiply(q, u, dst=q)
-                    np.floor(q, out=fl)
-                    cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (never 0)
-                    np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
-                    np.add(X, np.float32(c0), out=X)
-                cv2.remap(atlas.atlas, xy[0][0], xy[1][0], cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+        for px, py, beta, oc, u, fl, eb, ls, axes, site, det in b["chunks"]:
+            cv2.addWeighted(px, c[0], py, c[1], c[2], dst=u)  # d_z / z
+            cv2.divide(1.0, u, dst=u)  # u = z / d_z
+            np.abs(u, out=fl)
+            # signed footprint in site texels, k·u·|u|·alpha/(z·|z|); its exponent byte, as above
+            cv2.multiply(u, fl, dst=fl, scale=k)
+            cv2.multiply(fl, beta, dst=fl)
+            cv2.convertScaleAbs(fl.view(np.int32), dst=eb, alpha=2.0**-23, beta=_EB_OFFSET - 0.5)
+            cv2.LUT(eb, site_lut, dst=ls)  # L << 23 per pixel
+            for (a, period, c1, c0), (q, X, Xi) in zip(site_axes, axes, strict=True):
+                cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
+                cv2.multiply(q, u, dst=q)
+                _wrap(q, period, c1, c0, fl, X, Xi, ls)
+            cv2.remap(site_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=site,
+                      borderMode=cv2.BORDER_REPLICATE)
+            cv2.LUT(eb, det_lut, dst=ls)
+            for ((s, o), period, c1, c0), (q, X, Xi) in zip(det_axes, axes, strict=True):
+                cv2.addWeighted(q, s, q, 0.0, o, dst=q)
+                _wrap(q, period, c1, c0, fl, X, Xi, ls)
+            cv2.remap(det_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=det,
+                      borderMode=cv2.BORDER_REPLICATE)
             cv2.multiply(site, det, dst=oc, scale=1.0 / 128.0)
-            if sky_chunks[ci]:  # some ray of this chunk may miss the ground
-                cv2.multiply(wz, z, dst=q)
-                np.copyto(oc, np.uint8(SKY_GREY), where=q <= _EPS_DZ)
+        out: U8 = b["out"]
         return out
 
     def _unpack(self, packed: U8) -> U8:
@@ -528,6 +538,16 @@ class Renderer:
         return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / taps), np.uint8)
 
 
+def _wrap(q: F32, period: float, c1: float, c0: float, fl: F32, X: F32, Xi: NDArray[np.int32],
+          ls: NDArray[np.int32]) -> None:
+    """Atlas coordinate X = 2^-L · (P·frac(q) + c1) + c0 of period coordinates q, in place in X
+    (`Xi` is X's int32 view, `ls` the per-pixel L << 23, `fl` scratch)."""
+    np.floor(q, out=fl)
+    cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (never 0)
+    np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
+    np.add(X, np.float32(c0), out=X)
+
+
 _PRECOMPUTED: dict[str, dict[str, Any]] = {}
 
 
@@ -603,17 +623,14 @@ def _precompute(camera: CameraModel) -> dict[str, Any]:
     b_half = np.maximum.reduceat(spread + half[block_tiles], b_start) + 1e-4
     # chart p = (x/z, y/z) (|z| kept >= 1e-6: a direction change of at most 1e-6 rad)
     z = np.where(np.abs(rays[:, 2]) < 1e-6, np.where(rays[:, 2] < 0, -1e-6, 1e-6), rays[:, 2])
-    chunk_theta = theta.reshape(rows, _COLS)
-    chunk_theta_max = np.array([chunk_theta[i:i + _CHUNK_ROWS].max() for i in range(0, rows, _CHUNK_ROWS)])
 
     def plane(x: NDArray[Any], dtype: Any = np.float32) -> NDArray[Any]:
         return np.ascontiguousarray(x.astype(dtype).reshape(rows, _COLS))
 
     pre: dict[str, Any] = {
         "mask": mask, "rows": rows, "flat": flat, "valid": plane(valid * 255, np.uint8),
-        "px": plane(rays[:, 0] / z), "py": plane(rays[:, 1] / z), "z": plane(z), "beta": plane(alpha / (z * z)),
+        "px": plane(rays[:, 0] / z), "py": plane(rays[:, 1] / z), "z": plane(z), "beta": plane(alpha / (z * np.abs(z))),
         "alpha": plane(alpha),
-        "chunk_theta_max": chunk_theta_max,
         "rays_t": np.ascontiguousarray(rays.T, np.float32), "alpha32": alpha.astype(np.float32),
         "tile_rows": tile_rows,
         "theta": theta.astype(np.float32), "theta_max": float(theta[valid].max()),

@@ -50,6 +50,7 @@ DEFAULT_SITE = "textures/site_park_brighton_DJI_0027_2000.jpg"
 DEFAULT_SITE_GSD = 0.0171 * 2.0  # the 4000 px frame at 1.71 cm/px, shipped at 2000 px
 DEFAULT_SURFACE = "textures/grass_lawn_gazebo-cloverleaf.jpg"
 DEFAULT_SURFACE_GSD = 0.0025
+SKY_GREY = 232  #: grey level of rays that never meet the ground (bright, nearly saturated sky)
 
 
 class WorldError(CompanionError):
@@ -64,12 +65,15 @@ class MipAtlas:
     Level L (texels 2^L times larger) sits at rows Y_L = pad + 2.5·P_y·(1 − 2^-L) with a one-texel wrap
     border, so a wrapped fraction f ∈ [0, 1) of the period maps to atlas coordinates that are affine in
     s = 2^-L:  X = s·(f_x·P_x + 0.5) + (pad − 0.5),  Y = s·(f_y·P_y + 0.5 − 2.5·P_y) + (Y_0 + 2.5·P_y − 0.5).
+    The limit of those maps as s → 0, (pad − 0.5, Y_0 + 2.5·P_y − 0.5), lies past the last level; a 3×3
+    block of `limit_value` there is what a "level ∞" lookup reads (the renderer's sky, in one remap).
     """
 
     PAD = 1
+    LIMIT_LEVEL = 100  #: 2^-100 takes a coordinate of exponent >= 126 to within 2^-70 of the limit point
 
     def __init__(self, canvas: U8, max_level: int | None = None, fine: U8 | None = None,
-                 fine_levels: int = 0) -> None:
+                 fine_levels: int = 0, limit_value: int = 128) -> None:
         h, w = canvas.shape
         lmax = 0
         while (h % (2 ** (lmax + 2)) == 0 and w % (2 ** (lmax + 2)) == 0 and h >> (lmax + 1) >= 16
@@ -81,8 +85,11 @@ class MipAtlas:
         self.max_level = lmax
         pad = self.PAD
         self.y0 = pad
-        rows = self._row(lmax) + (h >> lmax) + pad + 1
+        self.limit_row = pad + (5 * h) // 2  # rows of the limit block: limit_row - 1 .. limit_row + 1
+        rows = max(self._row(lmax) + (h >> lmax) + pad + 1, self.limit_row + 2)
         atlas = np.zeros((rows, w + 2 * pad + 1), np.uint8)
+        assert self._row(lmax) + (h >> lmax) + pad < self.limit_row - 1, "limit block overlaps the last level"
+        atlas[self.limit_row - 1:self.limit_row + 2, 0:3] = int(limit_value)
         level = canvas.astype(np.float32)
         fine_level = fine.astype(np.float32) if fine is not None else None
         self.levels: list[U8] = []
@@ -105,16 +112,20 @@ class MipAtlas:
         self.cy1 = 0.5 - 2.5 * h
         self.cy0 = self.y0 + 2.5 * h - 0.5
         self.mean = float(canvas.mean())
-        self._scale_luts: dict[int, NDArray[np.int32]] = {}
+        self._scale_luts: dict[tuple[int, int, int], NDArray[np.int32]] = {}
 
-    def scale_lut(self, shift: int = 0) -> NDArray[np.int32]:
-        """Per-level table indexed by the biased float exponent e of the footprint in site texels:
-        (level << 23) with level = clip(e − 127 + shift, 0, max_level). Subtracting it from the bits of
-        a (nonzero, normal) float32 multiplies that float by 2^-level exactly."""
-        if shift not in self._scale_luts:
-            level = np.clip(np.arange(256) - 127 + shift, 0, self.max_level)
-            self._scale_luts[shift] = (level.astype(np.int32) << 23).reshape(1, 256)
-        return self._scale_luts[shift]
+    def scale_lut(self, shift: int = 0, offset: int = 0, limit_below: int = -1) -> NDArray[np.int32]:
+        """Per-level table indexed by the biased float exponent e of the footprint in site texels, plus
+        `offset`: (level << 23) with level = clip(e − 127 + shift, 0, max_level). Subtracting it from the
+        bits of a (nonzero, normal) float32 multiplies that float by 2^-level exactly. Indices up to
+        `limit_below` get LIMIT_LEVEL instead, which takes any atlas coordinate to the limit block."""
+        key = (shift, offset, limit_below)
+        if key not in self._scale_luts:
+            i = np.arange(256)
+            level = np.clip(i - offset - 127 + shift, 0, self.max_level)
+            level = np.where(i <= limit_below, self.LIMIT_LEVEL, level)
+            self._scale_luts[key] = (level.astype(np.int32) << 23).reshape(1, 256)
+        return self._scale_luts[key]
 
     def _row(self, level: int) -> int:
         return round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level))
@@ -512,7 +523,7 @@ class World:
             site = np.clip(np.rint(m + spec.site.contrast * (site.astype(np.float32) - m)), 0, 255).astype(np.uint8)
         skey = ("site", hash(site.tobytes()), site.shape, mult)
         if skey not in _ATLAS_CACHE:
-            _cache_put(skey, MipAtlas(mirror_canvas(site, mult)))
+            _cache_put(skey, MipAtlas(mirror_canvas(site, mult), limit_value=SKY_GREY))
         self.site = _ATLAS_CACHE[skey]
         org = spec.site.origin_px if spec.site.origin_px is not None else ((w0 - 1) / 2, (h0 - 1) / 2)
         # canvas texel coordinate (column, row) of world (north 0, east 0)
