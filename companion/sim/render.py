@@ -169,7 +169,7 @@ class Renderer:
 
     def _layer_maps(self, R: F64, pos: F64, h: float) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
         """Per layer: atlas, level-scale table and, per axis, how its period coordinate q is made and
-        then (period P, c1, c0) of the atlas coordinate X = 2^-L · (P·frac(q) + c1) + c0 (see MipAtlas).
+        then (period P, c1) of the atlas coordinate X = 2^-L · (P·frac(q) + c1) (see MipAtlas).
 
         Site: q = (a · ray) / (r_z · ray), given as the row a. Detail: its axes are the site's, so its q
         is affine in the site's, q_d = s·q + o, given as (s, o) (one operation instead of two)."""
@@ -185,12 +185,12 @@ class Renderer:
         (sx, sy), (dx, dy) = frac
         s_at, d_at = w.site, w.detail
         g = w.site_gsd
-        site_axes = ((sx * r_z + (h / (g * s_at.px)) * r_e, float(s_at.px), s_at.cx1, s_at.cx0),
-                     (sy * r_z - (h / (g * s_at.py)) * r_n, float(s_at.py), s_at.cy1, s_at.cy0))
+        site_axes = ((sx * r_z + (h / (g * s_at.px)) * r_e, float(s_at.px), s_at.cx1),
+                     (sy * r_z - (h / (g * s_at.py)) * r_n, float(s_at.py), s_at.cy1))
         kx = (g * s_at.px) / (w.detail_gsd * d_at.px)
         ky = (g * s_at.py) / (w.detail_gsd * d_at.py)
-        det_axes = (((kx, dx - kx * sx), float(d_at.px), d_at.cx1, d_at.cx0),
-                    ((ky, dy - ky * sy), float(d_at.py), d_at.cy1, d_at.cy0))
+        det_axes = (((kx, dx - kx * sx), float(d_at.px), d_at.cx1),
+                    ((ky, dy - ky * sy), float(d_at.py), d_at.cy1))
         return ((s_at, s_at.scale_lut(0, _EB_OFFSET, _EB_SKY_MAX), site_axes),
                 (d_at, d_at.scale_lut(w.detail_shift, _EB_OFFSET, _EB_SKY_MAX), det_axes))
 
@@ -221,16 +221,16 @@ class Renderer:
             cv2.multiply(fl, beta, dst=fl)
             cv2.convertScaleAbs(fl.view(np.int32), dst=eb, alpha=2.0**-23, beta=_EB_OFFSET - 0.5)
             cv2.LUT(eb, site_lut, dst=ls)  # L << 23 per pixel
-            for (a, period, c1, c0), (q, X, Xi) in zip(site_axes, axes, strict=True):
+            for (a, period, c1), (q, X, Xi) in zip(site_axes, axes, strict=True):
                 cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
                 cv2.multiply(q, u, dst=q)
-                _wrap(q, period, c1, c0, fl, X, Xi, ls)
+                _wrap(q, period, c1, fl, X, Xi, ls)
             cv2.remap(site_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=site,
                       borderMode=cv2.BORDER_REPLICATE)
             cv2.LUT(eb, det_lut, dst=ls)
-            for ((s, o), period, c1, c0), (q, X, Xi) in zip(det_axes, axes, strict=True):
+            for ((s, o), period, c1), (q, X, Xi) in zip(det_axes, axes, strict=True):
                 cv2.addWeighted(q, s, q, 0.0, o, dst=q)
-                _wrap(q, period, c1, c0, fl, X, Xi, ls)
+                _wrap(q, period, c1, fl, X, Xi, ls)
             cv2.remap(det_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=det,
                       borderMode=cv2.BORDER_REPLICATE)
             cv2.multiply(site, det, dst=oc, scale=1.0 / 128.0)
@@ -364,15 +364,11 @@ class Renderer:
                 cv2.LUT(eb, lut, dst=ls)
                 # face coordinates in metres: top (along, across), sides (along or across, height)
                 ju, jv = (0, 1) if a == 2 else ((1, 2) if a == 0 else (0, 2))
-                for j, extra, period, c1, c0, out in ((ju, 0.0, atlas.px, atlas.cx1, atlas.cx0, X),
-                                                     (jv, 0.0 if a == 2 else 7.3 * a, atlas.py, atlas.cy1,
-                                                      atlas.cy0, Y)):
+                for j, extra, period, c1, out in ((ju, 0.0, atlas.px, atlas.cx1, X),
+                                                  (jv, 0.0 if a == 2 else 7.3 * a, atlas.py, atlas.cy1, Y)):
                     scale = 1.0 / (gsd * period)
                     cv2.addWeighted(xs[j], scale, xs[j], 0.0, (o_l[j] + extra) * scale, dst=q)
-                    np.floor(q, out=fl)
-                    cv2.addWeighted(q, float(period), fl, -float(period), c1, dst=out)
-                    cv2.subtract(out.view(np.int32), ls, dst=out.view(np.int32))
-                    cv2.add(out, c0, dst=out)
+                    _wrap(q, float(period), c1, fl, out, out.view(np.int32), ls)
                 base = cv2.remap(atlas.atlas, X, Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 vals = cv2.convertScaleAbs(base, alpha=gain * float(shades[2 * a + side]))
                 cv2.copyTo(vals, ok, cur)
@@ -538,14 +534,12 @@ class Renderer:
         return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / taps), np.uint8)
 
 
-def _wrap(q: F32, period: float, c1: float, c0: float, fl: F32, X: F32, Xi: NDArray[np.int32],
-          ls: NDArray[np.int32]) -> None:
-    """Atlas coordinate X = 2^-L · (P·frac(q) + c1) + c0 of period coordinates q, in place in X
+def _wrap(q: F32, period: float, c1: float, fl: F32, X: F32, Xi: NDArray[np.int32], ls: NDArray[np.int32]) -> None:
+    """Atlas coordinate X = 2^-L · (P·frac(q) + c1) of period coordinates q, in place in X
     (`Xi` is X's int32 view, `ls` the per-pixel L << 23, `fl` scratch)."""
     np.floor(q, out=fl)
-    cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (never 0)
+    cv2.addWeighted(q, period, fl, -period, c1, dst=X)  # P·frac(q) + c1 (c1 >= 1: never 0)
     np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
-    np.add(X, np.float32(c0), out=X)
 
 
 _PRECOMPUTED: dict[str, dict[str, Any]] = {}

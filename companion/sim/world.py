@@ -62,18 +62,23 @@ class WorldError(CompanionError):
 class MipAtlas:
     """A seamless periodic texture and its mip levels packed in one image, for a single `cv2.remap`.
 
-    Level L (texels 2^L times larger) sits at rows Y_L = pad + 2.5·P_y·(1 − 2^-L) with a one-texel wrap
-    border, so a wrapped fraction f ∈ [0, 1) of the period maps to atlas coordinates that are affine in
-    s = 2^-L:  X = s·(f_x·P_x + 0.5) + (pad − 0.5),  Y = s·(f_y·P_y + 0.5 − 2.5·P_y) + (Y_0 + 2.5·P_y − 0.5).
-    The limit of those maps as s → 0, (pad − 0.5, Y_0 + 2.5·P_y − 0.5), lies past the last level; a 3×3
-    block of `limit_value` there is what a "level ∞" lookup reads (the renderer's sky, in one remap).
+    Texel coordinates count texel centres (texel j of level 0 is at j). Texel j of level L (texels
+    2^L times larger) is centred on level-0 texel 2^L·j, so a point at period fraction f sits at level-L
+    coordinate 2^-L·P·f. Level L is stored at column 2^(lmax−L) and row B·2^-L, B = P_y + 2^(lmax+1),
+    with a one-texel wrap border right and below, so atlas coordinates are plain multiples of s = 2^-L,
+    with no offset to add:  X = s·(f_x·P_x + cx1),  Y = s·(f_y·P_y + cy1),  cx1 = 2^lmax, cy1 = B.
+    The levels converge on (0, 0) as s → 0; a 2×2 block of `limit_value` there is what a "level ∞"
+    lookup reads (the renderer's sky, in the same remap).
+
+    Each level is the one below filtered at its even texels with the symmetric half-band kernel
+    [−1, 0, 9, 16, 9, 0, −1]/32 (periodic): it keeps the period and every feature's centroid, cuts what
+    would alias, and is sharper below the new Nyquist than a 2×2 box.
     """
 
-    PAD = 1
-    LIMIT_LEVEL = 100  #: 2^-100 takes a coordinate of exponent >= 126 to within 2^-70 of the limit point
+    LIMIT_LEVEL = 100  #: 2^-100 takes any atlas coordinate to within 2^-60 texels of the limit point
+    _HALF_BAND = ((1, 9.0 / 32.0), (3, -1.0 / 32.0))  #: (offset, weight) of the kernel besides its 1/2 centre
 
-    def __init__(self, canvas: U8, max_level: int | None = None, fine: U8 | None = None,
-                 fine_levels: int = 0, limit_value: int = 128) -> None:
+    def __init__(self, canvas: U8, max_level: int | None = None, limit_value: int = 128) -> None:
         h, w = canvas.shape
         lmax = 0
         while (h % (2 ** (lmax + 2)) == 0 and w % (2 ** (lmax + 2)) == 0 and h >> (lmax + 1) >= 16
@@ -83,36 +88,28 @@ class MipAtlas:
             lmax = min(lmax, max_level)
         self.px, self.py = w, h
         self.max_level = lmax
-        pad = self.PAD
-        self.y0 = pad
-        self.limit_row = pad + (5 * h) // 2  # rows of the limit block: limit_row - 1 .. limit_row + 1
-        rows = max(self._row(lmax) + (h >> lmax) + pad + 1, self.limit_row + 2)
-        atlas = np.zeros((rows, w + 2 * pad + 1), np.uint8)
-        assert self._row(lmax) + (h >> lmax) + pad < self.limit_row - 1, "limit block overlaps the last level"
-        atlas[self.limit_row - 1:self.limit_row + 2, 0:3] = int(limit_value)
+        cx, by = 2 ** lmax, h + 2 ** (lmax + 1)
+        atlas = np.zeros((by + h + 1, cx + w + 1), np.uint8)
+        atlas[0:2, 0:2] = int(limit_value)
         level = canvas.astype(np.float32)
-        fine_level = fine.astype(np.float32) if fine is not None else None
-        self.levels: list[U8] = []
         for L in range(lmax + 1):
-            use = fine_level if fine_level is not None and fine_levels > L else level
-            lv = np.clip(np.rint(use), 0, 255).astype(np.uint8)
-            self.levels.append(lv)
-            y = self._row(L)
-            padded = np.pad(lv, pad, mode="wrap")
-            atlas[y - pad:y - pad + padded.shape[0], 0:padded.shape[1]] = padded
-            if lmax > L:  # 2x2 box filter keeps the period and the centroid of every feature
-                level = 0.25 * (level[0::2, 0::2] + level[1::2, 0::2] + level[0::2, 1::2] + level[1::2, 1::2])
-                if fine_level is not None:
-                    fl = fine_level
-                    fine_level = 0.25 * (fl[0::2, 0::2] + fl[1::2, 0::2] + fl[0::2, 1::2] + fl[1::2, 1::2])
+            lv = np.clip(np.rint(level), 0, 255).astype(np.uint8)
+            r0, c0 = by >> L, cx >> L
+            atlas[r0:r0 + lv.shape[0] + 1, c0:c0 + lv.shape[1] + 1] = np.pad(lv, ((0, 1), (0, 1)), mode="wrap")
+            if lmax > L:
+                level = np.ascontiguousarray(self._down(self._down(level).T).T)
         self.atlas: U8 = atlas
-        # constants of the affine maps (see class docstring)
-        self.cx1 = 0.5
-        self.cx0 = pad - 0.5
-        self.cy1 = 0.5 - 2.5 * h
-        self.cy0 = self.y0 + 2.5 * h - 0.5
+        self.cx1, self.cy1 = float(cx), float(by)  # X = s·(f'·P + c1), see the class docstring
         self.mean = float(canvas.mean())
         self._scale_luts: dict[tuple[int, int, int], NDArray[np.int32]] = {}
+
+    @classmethod
+    def _down(cls, a: F32) -> F32:
+        """Half the rows: the periodic half-band filter evaluated at the even rows."""
+        out = 0.5 * a[0::2]
+        for k, wgt in cls._HALF_BAND:
+            out += wgt * (np.roll(a, k, axis=0)[0::2] + np.roll(a, -k, axis=0)[0::2])
+        return np.asarray(out, np.float32)
 
     def scale_lut(self, shift: int = 0, offset: int = 0, limit_below: int = -1) -> NDArray[np.int32]:
         """Per-level table indexed by the biased float exponent e of the footprint in site texels, plus
@@ -127,15 +124,12 @@ class MipAtlas:
             self._scale_luts[key] = (level.astype(np.int32) << 23).reshape(1, 256)
         return self._scale_luts[key]
 
-    def _row(self, level: int) -> int:
-        return round(self.PAD + 2.5 * self.py * (1.0 - 2.0 ** -level))
-
     def coords(self, fx: NDArray[np.floating[Any]], fy: NDArray[np.floating[Any]],
                level: NDArray[np.integer[Any]]) -> tuple[F32, F32]:
         """Atlas coordinates of wrapped period fractions (fx, fy) ∈ [0, 1) at integer levels."""
         s = np.exp2(-np.arange(self.max_level + 1, dtype=np.float64))[np.clip(level, 0, self.max_level)]
-        x = s * (fx * self.px + self.cx1) + self.cx0
-        y = s * (fy * self.py + self.cy1) + self.cy0
+        x = s * (fx * self.px + self.cx1)
+        y = s * (fy * self.py + self.cy1)
         return x.astype(np.float32), y.astype(np.float32)
 
     def sample(self, fx: NDArray[np.floating[Any]], fy: NDArray[np.floating[Any]],
@@ -150,7 +144,7 @@ class MipAtlas:
         mx = np.empty(rows * cols, np.float32)
         my = np.empty(rows * cols, np.float32)
         mx[:n], my[:n] = x, y
-        mx[n:], my[n:] = self.cx0, self.cy0
+        mx[n:], my[n:] = self.cx1, self.cy1
         out = cv2.remap(self.atlas, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
         return np.asarray(out, np.uint8).ravel()[:n]
