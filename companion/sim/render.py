@@ -42,7 +42,7 @@ I64 = NDArray[np.int64]
 
 _COLS = 1024  #: width of the packed per-pixel arrays
 _TILE = 16  #: lens pixels are packed tile by tile (tiles of _TILE × _TILE pixels)
-_CHUNK_ROWS = 32  #: packed rows per pipeline chunk (its temporaries stay in the L2 cache)
+_CHUNK_ROWS = 32  #: at most this many packed rows per pipeline chunk (its temporaries stay in the L2 cache)
 _EB_OFFSET = 100  #: offset of the footprint's exponent byte (positive footprints: e + 100 >= 157)
 _EB_SKY_MAX = 256 - _EB_OFFSET  #: ... and negative ones (rays that miss the ground) at most this
 _BANK_PAD = 1 << 16  #: range of the random offset into the noise bank
@@ -94,6 +94,8 @@ class Renderer:
         self._pre = pre
         self.mask: NDArray[np.bool_] = pre["mask"]
         self._rows = pre["rows"]
+        n_chunks = -(-self._rows // _CHUNK_ROWS)
+        self._chunk_rows = -(-self._rows // n_chunks)  # chunks of equal size (no sliver of a last chunk)
         self._vig: U8 | None = None
         self._vig_strength = -1.0
         # seeded noise bank (standard normal, 1/16 grey level units), read at a random offset per frame;
@@ -148,8 +150,9 @@ class Renderer:
     def _buffers(self) -> dict[str, Any]:
         """This renderer's work buffers and, per chunk, the views the pipeline works on."""
         if not hasattr(self, "_buf"):
-            c = (min(_CHUNK_ROWS, self._rows), _COLS)
-            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("u", "qx", "qy", "fl", "x", "y")}
+            step = self._chunk_rows
+            c = (step, _COLS)
+            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("wz", "qx", "qy", "fl", "x", "y")}
             buf.update({k: np.empty(c, np.uint8) for k in ("eb", "site", "det")})
             buf["ls"] = np.empty(c, np.int32)
             buf["sig"] = np.empty(c, np.uint8)
@@ -157,12 +160,12 @@ class Renderer:
             buf["out"] = np.empty((self._rows, _COLS), np.uint8)
             pre = self._pre
             chunks = []  # per chunk: views of the per-camera planes, the output and the work buffers
-            for r0 in range(0, self._rows, _CHUNK_ROWS):
-                r1 = min(r0 + _CHUNK_ROWS, self._rows)
+            for r0 in range(0, self._rows, step):
+                r1 = min(r0 + step, self._rows)
                 m = r1 - r0
                 axes = tuple((buf[q][:m], buf[k][:m], buf[k][:m].view(np.int32)) for q, k in (("qx", "x"), ("qy", "y")))
                 chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1],
-                               *(buf[k][:m] for k in ("u", "fl", "eb", "ls")), axes, buf["site"][:m], buf["det"][:m]))
+                               *(buf[k][:m] for k in ("wz", "fl", "eb", "ls")), axes, buf["site"][:m], buf["det"][:m]))
             buf["chunks"] = chunks
             self._buf = buf
         return self._buf
@@ -201,8 +204,8 @@ class Renderer:
         by z is affine in p, so every per-pixel linear form is one `cv2.addWeighted`); ratios of two
         forms, which is all the ground intersection needs, do not depend on that scaling.
 
-        The footprint carries the sign of the ray's downward component d_z: k·u·|u|·alpha/(z·|z|) with
-        u = z/d_z. Its float bits, read as an int32 and scaled by 2^-23 with the offset _EB_OFFSET − 0.5,
+        The footprint carries the sign of the ray's downward component d_z: k·alpha/(z·|z|)/(w·|w|) with
+        w = d_z/z. Its float bits, read as an int32 and scaled by 2^-23 with the offset _EB_OFFSET − 0.5,
         give in one saturating conversion the exponent e + _EB_OFFSET for a positive footprint (e is at
         least 57 for any real one) and at most 156 for a negative one (the int32 of a negative float
         is its magnitude's bits − 2^31). The level table sends the negative ones to MipAtlas.LIMIT_LEVEL:
@@ -212,18 +215,17 @@ class Renderer:
         (site_at, site_lut, site_axes), (det_at, det_lut, det_axes) = self._layer_maps(R, pos, h)
         c = R[2]
         k = h / self.world.site_gsd * 2.0**self.lod_bias
-        for px, py, beta, oc, u, fl, eb, ls, axes, site, det in b["chunks"]:
-            cv2.addWeighted(px, c[0], py, c[1], c[2], dst=u)  # d_z / z
-            cv2.divide(1.0, u, dst=u)  # u = z / d_z
-            np.abs(u, out=fl)
-            # signed footprint in site texels, k·u·|u|·alpha/(z·|z|); its exponent byte, as above
-            cv2.multiply(u, fl, dst=fl, scale=k)
-            cv2.multiply(fl, beta, dst=fl)
+        for px, py, beta, oc, wz, fl, eb, ls, axes, site, det in b["chunks"]:
+            cv2.addWeighted(px, c[0], py, c[1], c[2], dst=wz)  # d_z / z
+            # signed footprint in site texels, k·alpha / (z·|z|) / (wz·|wz|); its exponent byte, as above
+            np.abs(wz, out=fl)
+            cv2.multiply(wz, fl, dst=fl)
+            cv2.divide(beta, fl, dst=fl, scale=k)
             cv2.convertScaleAbs(fl.view(np.int32), dst=eb, alpha=2.0**-23, beta=_EB_OFFSET - 0.5)
             cv2.LUT(eb, site_lut, dst=ls)  # L << 23 per pixel
             for (a, period, c1), (q, X, Xi) in zip(site_axes, axes, strict=True):
                 cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
-                cv2.multiply(q, u, dst=q)
+                cv2.divide(q, wz, dst=q)
                 _wrap(q, period, c1, fl, X, Xi, ls)
             cv2.remap(site_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=site,
                       borderMode=cv2.BORDER_REPLICATE)
@@ -455,8 +457,9 @@ class Renderer:
         vig = self._vignette(e.vignetting) if e.vignetting > 0 else None
         valid = self._pre["valid"]
         b = self._buffers()
-        for r0 in range(0, self._rows, _CHUNK_ROWS):  # in chunks: the temporaries stay in the cache
-            r1 = min(r0 + _CHUNK_ROWS, self._rows)
+        step = self._chunk_rows
+        for r0 in range(0, self._rows, step):  # in chunks: the temporaries stay in the cache
+            r1 = min(r0 + step, self._rows)
             pc = packed[r0:r1]
             if vig is not None:
                 cv2.multiply(pc, vig[r0:r1], dst=pc, scale=gain / 255.0)
