@@ -1,9 +1,10 @@
 """Render benchmark: milliseconds per 1100×1100 fisheye frame on one thread (median and p95).
 
-    python bench/render.py [--frames 60] [--world default] [--json]
+    python bench/render.py [--frames 60] [--world default] [--naive-every 10] [--json]
     python bench/render.py --docs docs/renders     # regenerate the documentation renders
 
-With --json the last line printed is one JSON object with median_ms and p95_ms.
+With --json the last line printed is one JSON object with median_ms and p95_ms. Beside it, in the
+same run, the baseline: a naive per-point renderer on every 10th of the same poses.
 """
 
 from __future__ import annotations
@@ -11,23 +12,67 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
+
+# one thread means one thread: BLAS worker threads (the baseline's matrix products) would otherwise
+# keep spinning on the second core after each product and steal time from the next measured frame
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import cv2
 import numpy as np
 
+from companion.geometry import r_world_cam
 from companion.sim.render import Renderer, SensorEffects
-from companion.sim.world import World
-from companion.vision.camera import load_camera
+from companion.sim.world import SKY_GREY, World
+from companion.vision.camera import CameraModel, load_camera
 from companion.vision.undistort import Undistorter
 
 DOC_WORLDS = (("grass", "default"), ("gravel", "gravel"), ("patio", "patio"))
 DOC_HEIGHTS = (0.5, 2.0, 10.0)
 
 
-def bench(frames: int, world_name: str, lens: str, effects: bool) -> dict[str, float]:
-    """Render `frames` random poses (0.5–10 m, roll/pitch ±8°, any yaw) after 5 warm-up frames."""
+class NaiveRenderer:
+    """The baseline: the straightforward per-pixel renderer that `Renderer` replaces. Every lens ray
+    (unprojected once) is rotated, intersected with the ground in float64 and sampled through the
+    world's own per-point sampler (`World.sample_ground`); no objects, no sensor effects."""
+
+    def __init__(self, cam: CameraModel, world: World) -> None:
+        self.cam, self.world = cam, world
+        self.vv, self.uu = np.nonzero(cam.valid_mask())
+        px = np.stack([self.uu, self.vv], 1).astype(np.float64)
+        self.rays, _ = cam.unproject(px)
+        ju = cam.unproject(px + np.array([1.0, 0.0]))[0] - self.rays
+        jv = cam.unproject(px + np.array([0.0, 1.0]))[0] - self.rays
+        a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
+        self.alpha = np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
+
+    def render(self, pos: list[float], roll: float, pitch: float, yaw: float) -> np.ndarray:
+        d = self.rays @ r_world_cam(roll, pitch, yaw).T
+        img = np.zeros((self.cam.height, self.cam.width), np.uint8)
+        ground = d[:, 2] > 1e-5
+        h = -pos[2]
+        t = h / d[ground, 2]
+        vals = self.world.sample_ground(pos[0] + d[ground, 0] * t, pos[1] + d[ground, 1] * t,
+                                        self.alpha[ground] * t / d[ground, 2])
+        img[self.vv, self.uu] = SKY_GREY
+        img[self.vv[ground], self.uu[ground]] = vals
+        return img
+
+
+def _pose(rng: np.random.Generator) -> tuple[list[float], float, float, float]:
+    h = float(rng.uniform(0.5, 10.0))
+    pos = [float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)), -h]
+    roll, pitch = np.radians(rng.uniform(-8, 8, 2))
+    return pos, float(roll), float(pitch), float(rng.uniform(-math.pi, math.pi))
+
+
+def bench(frames: int, world_name: str, lens: str, effects: bool, naive_every: int = 10) -> dict[str, float]:
+    """Render `frames` random poses (0.5–10 m, roll/pitch ±8°, any yaw) after 5 warm-up frames; every
+    `naive_every`-th pose is also rendered by the naive baseline (interleaved, so both see the same
+    machine: on a shared machine the ratio is the steadier figure)."""
     cv2.setNumThreads(1)
     t0, c0 = time.perf_counter(), time.process_time()
     world = World.from_file(world_name) if world_name != "default" else World.default()
@@ -36,25 +81,31 @@ def bench(frames: int, world_name: str, lens: str, effects: bool) -> dict[str, f
     t0, c0 = time.perf_counter(), time.process_time()
     ren = Renderer(cam, world, SensorEffects() if effects else SensorEffects.none(), seed=1)
     setup_s, setup_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    naive = NaiveRenderer(cam, world) if naive_every > 0 else None
     rng = np.random.default_rng(0)
-    times = []
-    cpu = []
+    times, cpu, base = [], [], []
     for i in range(frames + 5):
-        h = float(rng.uniform(0.5, 10.0))
-        pos = [float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)), -h]
-        roll, pitch = np.radians(rng.uniform(-8, 8, 2))
-        yaw = float(rng.uniform(-math.pi, math.pi))
+        pos, roll, pitch, yaw = _pose(rng)
         t0, c0 = time.perf_counter(), time.process_time()
-        ren.render(pos, float(roll), float(pitch), yaw, t=i / 15.0)
+        ren.render(pos, roll, pitch, yaw, t=i / 15.0)
         if i >= 5:  # warm-up frames excluded
             times.append((time.perf_counter() - t0) * 1000.0)
             cpu.append((time.process_time() - c0) * 1000.0)
+            if naive is not None and (i - 5) % naive_every == 0:
+                t0 = time.perf_counter()
+                naive.render(pos, roll, pitch, yaw)
+                base.append((time.perf_counter() - t0) * 1000.0)
     a = np.array(times)
     # cpu_*: process CPU time, less sensitive than wall time to other jobs on a busy machine
-    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "frames": frames,
-            "cpu_median_ms": float(np.median(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)),
-            "world_s": world_s, "world_cpu_s": world_cpu_s, "setup_s": setup_s, "setup_cpu_s": setup_cpu_s,
-            "width": cam.width, "height": cam.height}
+    r = {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "frames": frames,
+         "q1_ms": float(np.percentile(a, 25)), "q3_ms": float(np.percentile(a, 75)),
+         "cpu_median_ms": float(np.median(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)),
+         "world_s": world_s, "world_cpu_s": world_cpu_s, "setup_s": setup_s, "setup_cpu_s": setup_cpu_s,
+         "width": cam.width, "height": cam.height}
+    if base:
+        r.update(naive_median_ms=float(np.median(base)), naive_p95_ms=float(np.percentile(base, 95)),
+                 naive_frames=len(base))
+    return r
 
 
 def docs(out: Path) -> None:
@@ -98,16 +149,23 @@ def main() -> None:
     ap.add_argument("--world", default="default", help="world file or shipped name")
     ap.add_argument("--lens", default="fisheye")
     ap.add_argument("--no-effects", action="store_true")
+    ap.add_argument("--naive-every", type=int, default=10,
+                    help="also render every N-th pose with the naive baseline (0: none)")
     ap.add_argument("--json", action="store_true", help="last line: one JSON object")
     ap.add_argument("--docs", type=Path, help="write the documentation renders into this folder instead")
     args = ap.parse_args()
     if args.docs is not None:
         docs(args.docs)
         return
-    r = bench(max(50, args.frames), args.world, args.lens, not args.no_effects)
+    r = bench(max(50, args.frames), args.world, args.lens, not args.no_effects, args.naive_every)
+    budget = 1000.0 / 15.0
     print(f"render {r['width']}x{r['height']} {args.lens}, 1 thread, {r['frames']} frames: "
-          f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms "
-          f"(CPU time: median {r['cpu_median_ms']:.1f} ms, p95 {r['cpu_p95_ms']:.1f} ms)")
+          f"median {r['median_ms']:.1f} ms (quartiles {r['q1_ms']:.1f}-{r['q3_ms']:.1f}), p95 {r['p95_ms']:.1f} ms "
+          f"(CPU time: median {r['cpu_median_ms']:.1f} ms, p95 {r['cpu_p95_ms']:.1f} ms); target 15 ms")
+    if "naive_median_ms" in r:
+        print(f"baseline, naive per-point renderer (ground only, no effects), {r['naive_frames']} of the same "
+              f"poses: median {r['naive_median_ms']:.1f} ms, p95 {r['naive_p95_ms']:.1f} ms "
+              f"({r['naive_median_ms'] / r['median_ms']:.1f}x slower); camera frame interval {budget:.1f} ms")
     print(f"setup: world {r['world_s']:.2f} s (CPU {r['world_cpu_s']:.2f} s), "
           f"renderer {r['setup_s']:.2f} s (CPU {r['setup_cpu_s']:.2f} s)")
     if args.json:
