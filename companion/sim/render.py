@@ -163,9 +163,10 @@ class Renderer:
             for r0 in range(0, self._rows, step):
                 r1 = min(r0 + step, self._rows)
                 m = r1 - r0
-                axes = tuple((buf[q][:m], buf[k][:m], buf[k][:m].view(np.int32)) for q, k in (("qx", "x"), ("qy", "y")))
-                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1],
-                               *(buf[k][:m] for k in ("wz", "fl", "eb", "ls")), axes, buf["site"][:m], buf["det"][:m]))
+                v = {k: buf[k][:m] for k in ("wz", "fl", "eb", "ls", "qx", "qy", "x", "y", "site", "det")}
+                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1], v["wz"],
+                               v["fl"], v["fl"].view(np.int32), v["eb"], v["ls"], v["qx"], v["qy"], v["x"],
+                               v["x"].view(np.int32), v["y"], v["y"].view(np.int32), v["site"], v["det"]))
             buf["chunks"] = chunks
             self._buf = buf
         return self._buf
@@ -212,30 +213,48 @@ class Renderer:
         subtracting that from the exponent of the atlas coordinate lands on the atlas' limit point,
         filled with the sky (site) and with the neutral 128 (detail), so the sky costs no extra pass."""
         b = self._buffers()
-        (site_at, site_lut, site_axes), (det_at, det_lut, det_axes) = self._layer_maps(R, pos, h)
-        c = R[2]
+        (site_at, site_lut, ((ax, Px, cx), (ay, Py, cy))), (det_at, det_lut, det_axes) = self._layer_maps(R, pos, h)
+        ((sdx, odx), Pdx, cdx), ((sdy, ody), Pdy, cdy) = det_axes
+        site_atlas, det_atlas = site_at.atlas, det_at.atlas
+        c0, c1, c2 = (float(v) for v in R[2])
         k = h / self.world.site_gsd * 2.0**self.lod_bias
-        for px, py, beta, oc, wz, fl, eb, ls, axes, site, det in b["chunks"]:
-            cv2.addWeighted(px, c[0], py, c[1], c[2], dst=wz)  # d_z / z
+        # the loop runs 30 times a frame with ~28 array operations each: positional arguments and local
+        # names keep the interpreter's share small (the arrays are 31 k pixels, a few microseconds each)
+        aw, mul, div, lut, remap, csa = cv2.addWeighted, cv2.multiply, cv2.divide, cv2.LUT, cv2.remap, cv2.convertScaleAbs
+        floor, sub, absolute = np.floor, np.subtract, np.abs
+        linear, replicate, eb_scale, eb_beta = cv2.INTER_LINEAR, cv2.BORDER_REPLICATE, 2.0**-23, _EB_OFFSET - 0.5
+        for px, py, beta, oc, wz, fl, fli, eb, ls, qx, qy, X, Xi, Y, Yi, site, det in b["chunks"]:
+            aw(px, c0, py, c1, c2, wz)  # d_z / z
             # signed footprint in site texels, k·alpha / (z·|z|) / (wz·|wz|); its exponent byte, as above
-            np.abs(wz, out=fl)
-            cv2.multiply(wz, fl, dst=fl)
-            cv2.divide(beta, fl, dst=fl, scale=k)
-            cv2.convertScaleAbs(fl.view(np.int32), dst=eb, alpha=2.0**-23, beta=_EB_OFFSET - 0.5)
-            cv2.LUT(eb, site_lut, dst=ls)  # L << 23 per pixel
-            for (a, period, c1), (q, X, Xi) in zip(site_axes, axes, strict=True):
-                cv2.addWeighted(px, a[0], py, a[1], a[2], dst=q)
-                cv2.divide(q, wz, dst=q)
-                _wrap(q, period, c1, fl, X, Xi, ls)
-            cv2.remap(site_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=site,
-                      borderMode=cv2.BORDER_REPLICATE)
-            cv2.LUT(eb, det_lut, dst=ls)
-            for ((s, o), period, c1), (q, X, Xi) in zip(det_axes, axes, strict=True):
-                cv2.addWeighted(q, s, q, 0.0, o, dst=q)
-                _wrap(q, period, c1, fl, X, Xi, ls)
-            cv2.remap(det_at.atlas, axes[0][1], axes[1][1], cv2.INTER_LINEAR, dst=det,
-                      borderMode=cv2.BORDER_REPLICATE)
-            cv2.multiply(site, det, dst=oc, scale=1.0 / 128.0)
+            absolute(wz, fl)
+            mul(wz, fl, fl)
+            div(beta, fl, fl, k)
+            csa(fli, eb, eb_scale, eb_beta)
+            lut(eb, site_lut, ls)  # L << 23 per pixel
+            # site: period coordinates q = (a · p) / w, then X = 2^-L · (P·frac(q) + c1) (see _wrap)
+            aw(px, ax[0], py, ax[1], ax[2], qx)
+            div(qx, wz, qx)
+            floor(qx, fl)
+            aw(qx, Px, fl, -Px, cx, X)
+            sub(Xi, ls, Xi)
+            aw(px, ay[0], py, ay[1], ay[2], qy)
+            div(qy, wz, qy)
+            floor(qy, fl)
+            aw(qy, Py, fl, -Py, cy, Y)
+            sub(Yi, ls, Yi)
+            remap(site_atlas, X, Y, linear, site, replicate)
+            # detail: its period coordinates are affine in the site's
+            lut(eb, det_lut, ls)
+            aw(qx, sdx, qx, 0.0, odx, qx)
+            floor(qx, fl)
+            aw(qx, Pdx, fl, -Pdx, cdx, X)
+            sub(Xi, ls, Xi)
+            aw(qy, sdy, qy, 0.0, ody, qy)
+            floor(qy, fl)
+            aw(qy, Pdy, fl, -Pdy, cdy, Y)
+            sub(Yi, ls, Yi)
+            remap(det_atlas, X, Y, linear, det, replicate)
+            mul(site, det, oc, 1.0 / 128.0)
         out: U8 = b["out"]
         return out
 
