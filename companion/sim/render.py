@@ -7,11 +7,12 @@ tile has a small cone holding its rays. Rays are kept in the chart p = (x/z, y/z
 any linear form of a ray divided by z is then affine in p (one `cv2.addWeighted`), and ratios of two
 forms, which is all a plane intersection needs, do not depend on that per-pixel scale.
 
-Per frame, chunk by chunk (32 packed rows, whose temporaries stay in the CPU cache), with OpenCV
+Per frame, chunk by chunk (20 packed rows, whose temporaries stay in the CPU cache), with OpenCV
 array operations in float32: every ray is intersected with the ground plane, each layer's texture
 coordinate is wrapped into the layer's period, the pyramid level comes from the float exponent of
 the pixel's ground footprint (no logarithm; its scale 2^-L is applied exactly by subtracting L from
-the exponent bits of the coordinate), and one `cv2.remap` per layer samples its mip atlas bilinearly.
+the exponent bits of the coordinate), and one `cv2.remap` per layer samples its mip atlas bilinearly
+(rays that miss the ground are sent by their level to a block of sky in the same atlas).
 Boxes are ray-cast face by face, and patches slab by slab, only in the tiles whose ray cone can meet
 them. Sensor effects (vignetting, exposure and gain, Gaussian plus shot noise, motion blur from body
 rates) are seeded: the same seed and the same sequence of calls give the same images.
@@ -42,7 +43,7 @@ I64 = NDArray[np.int64]
 
 _COLS = 1024  #: width of the packed per-pixel arrays
 _TILE = 16  #: lens pixels are packed tile by tile (tiles of _TILE × _TILE pixels)
-_CHUNK_ROWS = 32  #: at most this many packed rows per pipeline chunk (its temporaries stay in the L2 cache)
+_CHUNK_ROWS = 20  #: at most this many packed rows per pipeline chunk (~20 k pixels: its temporaries stay in the L2 cache; measured best of 12-48)
 _EB_OFFSET = 100  #: offset of the footprint's exponent byte (positive footprints: e + 100 >= 157)
 _EB_SKY_MAX = 256 - _EB_OFFSET  #: ... and negative ones (rays that miss the ground) at most this
 _BANK_PAD = 1 << 16  #: range of the random offset into the noise bank
@@ -218,8 +219,8 @@ class Renderer:
         site_atlas, det_atlas = site_at.atlas, det_at.atlas
         c0, c1, c2 = (float(v) for v in R[2])
         k = h / self.world.site_gsd * 2.0**self.lod_bias
-        # the loop runs 30 times a frame with ~28 array operations each: positional arguments and local
-        # names keep the interpreter's share small (the arrays are 31 k pixels, a few microseconds each)
+        # the loop runs ~47 times a frame with 28 array operations each: positional arguments and local
+        # names keep the interpreter's share small (the arrays are 20 k pixels, a few microseconds each)
         aw, mul, div, lut, remap, csa = cv2.addWeighted, cv2.multiply, cv2.divide, cv2.LUT, cv2.remap, cv2.convertScaleAbs
         floor, sub, absolute = np.floor, np.subtract, np.abs
         linear, replicate, eb_scale, eb_beta = cv2.INTER_LINEAR, cv2.BORDER_REPLICATE, 2.0**-23, _EB_OFFSET - 0.5
