@@ -279,33 +279,18 @@ class Renderer:
 
     # ------------------------------------------------------------------------------ objects
     def _candidates(self, o: Box | Patch, R: F64, pos: F64) -> I64:
-        """Tiles whose ray cone can meet the object's volume: the cone's axis ray must hit the volume
-        grown by (farthest corner distance) · sin(cone half-angle). Blocks of 4×4 tiles are tested
-        first, then the tiles of the blocks that pass."""
+        """Tiles whose ray cone can meet the object's volume (see `_cones_meet`). Blocks of 4×4 tiles
+        are tested first, then the tiles of the blocks that pass."""
         pre = self._pre
         rot, o_l, lo, hi = _object_frame(o, pos)
-        far = np.maximum(np.abs(lo - o_l), np.abs(hi - o_l))  # per axis, to the farther face
-        dmax = math.sqrt(float((far * far).sum()))  # farthest corner
-        M = (rot @ R).T
-
-        def meets(axes: F64, sins: F64) -> NDArray[np.bool_]:
-            d = axes @ M  # cone axes in object axes
-            d = np.where(np.abs(d) < 1e-12, 1e-12, d)
-            grow = (dmax * sins + 1e-3)[:, None]
-            t1 = (lo - grow - o_l) / d
-            t2 = (hi + grow - o_l) / d
-            t_near = np.minimum(t1, t2).max(1)
-            t_far = np.maximum(t1, t2).min(1)
-            ok: NDArray[np.bool_] = (t_near <= t_far) & (t_far > 0)
-            return ok
-
-        blocks = np.flatnonzero(meets(pre["block_axis"], pre["block_sin"]))
+        M = rot @ R
+        blocks = np.flatnonzero(_cones_meet(pre["block_axis"], pre["block_sin"], M, o_l, lo, hi))
         if blocks.size == 0:
             return np.zeros(0, np.int64)
         starts, lens = pre["block_start"][blocks], pre["block_len"][blocks]
         offs = np.cumsum(lens) - lens
         cand = pre["block_tiles"][np.arange(int(lens.sum())) + np.repeat(starts - offs, lens)]
-        sel: I64 = cand[meets(pre["tile_axis"][cand], pre["tile_sin"][cand])]
+        sel: I64 = cand[_cones_meet(pre["tile_axis"][cand], pre["tile_sin"][cand], M, o_l, lo, hi)]
         return sel
 
     def _draw_objects(self, packed: U8, R: F64, pos: F64) -> None:
@@ -332,21 +317,16 @@ class Renderer:
     def _cast_box(self, o: Box, pos: F64, R: F64, tiles: I64, packed: U8) -> None:
         """Ray-cast a box in the candidate tiles and paint the pixels that see it (in place).
 
-        Per face that faces the camera (at most three; they never overlap in the image), the ray's
-        coordinates on the face plane are ratios D_j / D_a of the ray's object-axis components, each of
-        them affine in the chart p = (x/z, y/z) (one `cv2.addWeighted`); a pixel sees the face if both lie
-        on the face and the hit is in front of the camera. The face texture is sampled like the ground
-        (level from the float exponent of the footprint, one `cv2.remap`)."""
+        Per face that faces the camera (at most three; they never overlap in the image), only in the
+        candidate tiles whose cone can meet that face, the ray's coordinates on the face plane are
+        ratios D_j / D_a of the ray's object-axis components, each of them affine in the chart
+        p = (x/z, y/z) (one `cv2.addWeighted`); a pixel sees the face if both lie on the face and the
+        hit is in front of the camera. The face texture is sampled like the ground (level from the float
+        exponent of the footprint, one `cv2.remap`)."""
         pre, w = self._pre, self.world
         tt = _TILE * _TILE
         rot, o_l, lo, hi = _object_frame(o, pos)
         M = rot @ R  # camera ray -> object-axis direction
-        px, py, z, alpha = (pre[k].reshape(-1, tt)[tiles] for k in ("px", "py", "z", "alpha"))
-        D = []
-        for a in range(3):
-            Da = np.empty_like(px)
-            cv2.addWeighted(px, float(M[a, 0]), py, float(M[a, 1]), float(M[a, 2]), dst=Da)
-            D.append(Da)
         atlas = w.box_texture(o)
         gsd = o.gsd_m_per_px
         lut = atlas.scale_lut(0)
@@ -355,46 +335,54 @@ class Renderer:
             normals[2 * a, a], normals[2 * a + 1, a] = -1.0, 1.0
         shades = w.light.shade(normals @ rot)
         gain = o.brightness * atlas_gain(atlas.mean)
-        cur = packed.reshape(-1, tt)[tiles]
-        inv, zd, fp = np.empty_like(px), np.empty_like(px), np.empty_like(px)
-        q, fl, X, Y = np.empty_like(px), np.empty_like(px), np.empty_like(px), np.empty_like(px)
-        xs = {j: np.empty_like(px) for j in range(3)}
-        zero = np.zeros_like(px)
-        eb = np.empty(px.shape, np.uint8)
-        ls = np.empty(px.shape, np.int32)
+        axes, sins = pre["tile_axis"][tiles], pre["tile_sin"][tiles]
         for a in range(3):
             for side, bnd in ((0, lo[a]), (1, hi[a])):
                 sgn = 1.0 if side else -1.0  # outward normal sgn·e_a
                 if sgn * (o_l[a] - bnd) <= 0:
                     continue  # the camera is behind this face's plane: not seen
-                cv2.divide(float(bnd - o_l[a]), D[a], dst=inv)  # (b − o_a) / D_a = distance · z
-                cv2.multiply(D[a], z, dst=zd)  # direction along the normal axis (signed cos of incidence)
-                ok = np.asarray(cv2.compare(zd, zero, cv2.CMP_LT if sgn > 0 else cv2.CMP_GT))  # hit in front
-                others = [j for j in range(3) if j != a]
-                for j in others:
-                    cv2.multiply(D[j], inv, dst=xs[j])  # face coordinate − camera coordinate
-                    cv2.bitwise_and(ok, cv2.inRange(xs[j], float(lo[j] - o_l[j]), float(hi[j] - o_l[j])), dst=ok)
+                f_lo, f_hi = lo.copy(), hi.copy()
+                f_lo[a] = f_hi[a] = bnd
+                ft = tiles[_cones_meet(axes, sins, M, o_l, f_lo, f_hi)]
+                if ft.size == 0:
+                    continue
+                px, py, z, alpha = (pre[k].reshape(-1, tt)[ft] for k in ("px", "py", "z", "alpha"))
+                D = {}
+                for j in range(3):
+                    D[j] = np.empty_like(px)
+                    cv2.addWeighted(px, float(M[j, 0]), py, float(M[j, 1]), float(M[j, 2]), D[j])
+                inv, zd = np.empty_like(px), np.empty_like(px)
+                cv2.divide(float(bnd - o_l[a]), D[a], inv)  # (b − o_a) / D_a = distance · z
+                cv2.multiply(D[a], z, zd)  # direction along the normal axis (signed cos of incidence)
+                ok = np.asarray(cv2.compare(zd, np.zeros_like(zd), cv2.CMP_LT if sgn > 0 else cv2.CMP_GT))  # in front
+                for j in range(3):
+                    if j != a:
+                        cv2.multiply(D[j], inv, D[j])  # face coordinate − camera coordinate
+                        cv2.bitwise_and(ok, cv2.inRange(D[j], float(lo[j] - o_l[j]), float(hi[j] - o_l[j])), ok)
                 if not cv2.countNonZero(ok):
                     continue
                 # footprint / gsd = distance · alpha / max(cos, 0.05) / gsd, distance = inv / z
-                np.abs(zd, out=zd)
-                cv2.max(zd, 0.05, dst=zd)
-                cv2.divide(inv, z, dst=fp)
-                cv2.multiply(fp, alpha, dst=fp, scale=2.0**self.lod_bias / gsd)
-                cv2.divide(fp, zd, dst=fp)
-                cv2.convertScaleAbs(fp.view(np.int32), dst=eb, alpha=2.0**-23, beta=-0.5)
-                cv2.LUT(eb, lut, dst=ls)
+                fp = np.empty_like(px)
+                np.abs(zd, zd)
+                cv2.max(zd, 0.05, zd)
+                cv2.divide(inv, z, fp)
+                cv2.multiply(fp, alpha, fp, 2.0**self.lod_bias / gsd)
+                cv2.divide(fp, zd, fp)
+                ls = np.asarray(cv2.LUT(cv2.convertScaleAbs(fp.view(np.int32), alpha=2.0**-23, beta=-0.5), lut),
+                                np.int32)
                 # face coordinates in metres: top (along, across), sides (along or across, height)
                 ju, jv = (0, 1) if a == 2 else ((1, 2) if a == 0 else (0, 2))
+                X, Y = np.empty_like(px), np.empty_like(px)
                 for j, extra, period, c1, out in ((ju, 0.0, atlas.px, atlas.cx1, X),
                                                   (jv, 0.0 if a == 2 else 7.3 * a, atlas.py, atlas.cy1, Y)):
                     scale = 1.0 / (gsd * period)
-                    cv2.addWeighted(xs[j], scale, xs[j], 0.0, (o_l[j] + extra) * scale, dst=q)
-                    _wrap(q, float(period), c1, fl, out, out.view(np.int32), ls)
+                    cv2.addWeighted(D[j], scale, D[j], 0.0, (o_l[j] + extra) * scale, fp)
+                    _wrap(fp, float(period), c1, zd, out, out.view(np.int32), ls)
                 base = cv2.remap(atlas.atlas, X, Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 vals = cv2.convertScaleAbs(base, alpha=gain * float(shades[2 * a + side]))
+                cur = packed.reshape(-1, tt)[ft]
                 cv2.copyTo(vals, ok, cur)
-        packed.reshape(-1, tt)[tiles] = cur
+                packed.reshape(-1, tt)[ft] = cur
 
     def _cast_patch(self, o: Patch, pos: F64, R: F64, idx: I64) -> tuple[I64, U8]:
         """Ray-cast a raised or sunken ground patch (float32 slabs) at packed pixels `idx`; returns the
@@ -659,6 +647,24 @@ def _precompute(camera: CameraModel) -> dict[str, Any]:
         _PRECOMPUTED.pop(next(iter(_PRECOMPUTED)))
     _PRECOMPUTED[key] = pre
     return pre
+
+
+def _cones_meet(axes: F64, sins: F64, M: F64, o_l: F64, lo: F64, hi: F64) -> NDArray[np.bool_]:
+    """Which ray cones (unit axes in camera axes, sines of their half-angles) can meet the object-axis
+    volume [lo, hi] (a box, or a face when lo = hi on one axis) seen from o_l; M turns camera axes
+    into object axes. A cone can only if its axis ray hits the volume grown by (farthest corner
+    distance) · sin(half-angle)."""
+    far = np.maximum(np.abs(lo - o_l), np.abs(hi - o_l))  # per axis, to the farther face
+    dmax = math.sqrt(float((far * far).sum()))  # farthest corner
+    d = axes @ M.T  # cone axes in object axes
+    d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+    grow = (dmax * sins + 1e-3)[:, None]
+    t1 = (lo - grow - o_l) / d
+    t2 = (hi + grow - o_l) / d
+    t_near = np.minimum(t1, t2).max(1)
+    t_far = np.maximum(t1, t2).min(1)
+    ok: NDArray[np.bool_] = (t_near <= t_far) & (t_far > 0)
+    return ok
 
 
 def _object_frame(o: Box | Patch, pos: F64) -> tuple[F64, F64, F64, F64]:
