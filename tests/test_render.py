@@ -11,7 +11,16 @@ import pytest
 
 from companion.geometry import r_world_cam
 from companion.sim.render import Renderer, SensorEffects
-from companion.sim.world import SKY_GREY, LayerSpec, World, WorldError, WorldSpec, bake_surface, parse_world
+from companion.sim.world import (
+    SKY_GREY,
+    LayerSpec,
+    MipAtlas,
+    World,
+    WorldError,
+    WorldSpec,
+    bake_surface,
+    parse_world,
+)
 from companion.vision.camera import load_camera
 from companion.vision.undistort import Undistorter
 
@@ -202,6 +211,24 @@ def test_rays_that_miss_the_ground_see_the_sky(fisheye) -> None:
     assert up.sum() > 5000 and near_ground.sum() > 5000
     assert np.all(got[up] == SKY_GREY)
     assert (got[near_ground] == SKY_GREY).mean() < 0.02
+
+
+def test_mip_levels_keep_features_in_place() -> None:
+    # a blob seen through every level of the atlas stays where it is on the ground (a half-texel slip
+    # of level 3 would move it by 3.5 level-0 texels), and the limit point reads the limit value
+    size, x0, y0, sigma = 256, 100.3, 57.8, 8.0
+    yy, xx = np.mgrid[0:size, 0:size]
+    img = 40.0 + 200.0 * np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / (2 * sigma**2))
+    atlas = MipAtlas(np.clip(np.rint(img), 0, 255).astype(np.uint8), limit_value=201)
+    assert atlas.max_level >= 3
+    gy, gx = np.mgrid[-40:40.01:0.5, -40:40.01:0.5]
+    fx, fy = ((x0 + gx) / size).ravel(), ((y0 + gy) / size).ravel()
+    for level in range(atlas.max_level + 1):
+        v = atlas.sample(fx, fy, np.full(fx.size, level)).astype(np.float64) - 40.0
+        v = np.where(v > 5.0, v, 0.0)
+        cx, cy = (v * gx.ravel()).sum() / v.sum(), (v * gy.ravel()).sum() / v.sum()
+        assert math.hypot(cx, cy) < 0.1 + 0.1 * 2**level, (level, cx, cy)  # a slip is 0.5·2^L − 0.5
+    assert cv2.remap(atlas.atlas, np.float32([[1e-20]]), np.float32([[1e-20]]), cv2.INTER_LINEAR)[0, 0] == 201
 
 
 def test_box_is_painted_where_rays_hit_it(fisheye) -> None:

@@ -90,6 +90,8 @@ class Renderer:
         self.effects = effects if effects is not None else SensorEffects()
         self.seed = int(seed)
         self.lod_bias = float(lod_bias)
+        if not -8.0 <= self.lod_bias <= 8.0:  # also keeps every footprint's float exponent in range
+            raise ValueError(f"lod_bias must be within ±8 levels, got {lod_bias}")
         self._frame = 0
         pre = _precompute(camera)
         self._pre = pre

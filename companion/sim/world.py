@@ -75,7 +75,7 @@ class MipAtlas:
     would alias, and is sharper below the new Nyquist than a 2×2 box.
     """
 
-    LIMIT_LEVEL = 100  #: 2^-100 takes any atlas coordinate to within 2^-60 texels of the limit point
+    LIMIT_LEVEL = 100  #: 2^-100 takes any atlas coordinate (at least 1, at most 2^14) to within 2^-86 of (0, 0)
     _HALF_BAND = ((1, 9.0 / 32.0), (3, -1.0 / 32.0))  #: (offset, weight) of the kernel besides its 1/2 centre
 
     def __init__(self, canvas: U8, max_level: int | None = None, limit_value: int = 128) -> None:
@@ -99,7 +99,7 @@ class MipAtlas:
             if lmax > L:
                 level = np.ascontiguousarray(self._down(self._down(level).T).T)
         self.atlas: U8 = atlas
-        self.cx1, self.cy1 = float(cx), float(by)  # X = s·(f'·P + c1), see the class docstring
+        self.cx1, self.cy1 = float(cx), float(by)  # X = s·(f·P + c1), see the class docstring
         self.mean = float(canvas.mean())
         self._scale_luts: dict[tuple[int, int, int], NDArray[np.int32]] = {}
 
