@@ -43,7 +43,7 @@ I64 = NDArray[np.int64]
 
 _COLS = 1024  #: width of the packed per-pixel arrays
 _TILE = 16  #: lens pixels are packed tile by tile (tiles of _TILE × _TILE pixels)
-_CHUNK_ROWS = 20  #: at most this many packed rows per pipeline chunk (~20 k pixels: its temporaries stay in the L2 cache; measured best of 12-48)
+_CHUNK_ROWS = 20  #: at most this many packed rows per pipeline chunk (~20 k pixels, its temporaries stay in the L2 cache; of 12-48 measured, 20-29 are fastest)
 _EB_OFFSET = 100  #: offset of the footprint's exponent byte (positive footprints: e + 100 >= 157)
 _EB_SKY_MAX = 256 - _EB_OFFSET  #: ... and negative ones (rays that miss the ground) at most this
 _BANK_PAD = 1 << 16  #: range of the random offset into the noise bank
@@ -155,7 +155,7 @@ class Renderer:
         if not hasattr(self, "_buf"):
             step = self._chunk_rows
             c = (step, _COLS)
-            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("wz", "qx", "qy", "fl", "x", "y")}
+            buf: dict[str, Any] = {k: np.empty(c, np.float32) for k in ("wz", "qx", "qy", "fl")}
             buf.update({k: np.empty(c, np.uint8) for k in ("eb", "site", "det")})
             buf["ls"] = np.empty(c, np.int32)
             buf["sig"] = np.empty(c, np.uint8)
@@ -166,10 +166,10 @@ class Renderer:
             for r0 in range(0, self._rows, step):
                 r1 = min(r0 + step, self._rows)
                 m = r1 - r0
-                v = {k: buf[k][:m] for k in ("wz", "fl", "eb", "ls", "qx", "qy", "x", "y", "site", "det")}
-                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1], v["wz"],
-                               v["fl"], v["fl"].view(np.int32), v["eb"], v["ls"], v["qx"], v["qy"], v["x"],
-                               v["x"].view(np.int32), v["y"], v["y"].view(np.int32), v["site"], v["det"]))
+                v = {k: buf[k][:m] for k in ("wz", "fl", "eb", "ls", "qx", "qy", "site", "det")}
+                chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1],
+                               v["wz"], v["wz"].view(np.int32), v["fl"], v["fl"].view(np.int32), v["eb"], v["ls"],
+                               v["qx"], v["qx"].view(np.int32), v["qy"], v["qy"].view(np.int32), v["site"], v["det"]))
             buf["chunks"] = chunks
             self._buf = buf
         return self._buf
@@ -226,7 +226,7 @@ class Renderer:
         aw, mul, div, lut, remap, csa = cv2.addWeighted, cv2.multiply, cv2.divide, cv2.LUT, cv2.remap, cv2.convertScaleAbs
         floor, sub, absolute = np.floor, np.subtract, np.abs
         linear, replicate, eb_scale, eb_beta = cv2.INTER_LINEAR, cv2.BORDER_REPLICATE, 2.0**-23, _EB_OFFSET - 0.5
-        for px, py, beta, oc, wz, fl, fli, eb, ls, qx, qy, X, Xi, Y, Yi, site, det in b["chunks"]:
+        for px, py, beta, oc, wz, wzi, fl, fli, eb, ls, qx, qxi, qy, qyi, site, det in b["chunks"]:
             aw(px, c0, py, c1, c2, wz)  # d_z / z
             # signed footprint in site texels, k·alpha / (z·|z|) / (wz·|wz|); its exponent byte, as above
             absolute(wz, fl)
@@ -234,29 +234,30 @@ class Renderer:
             div(beta, fl, fl, k)
             csa(fli, eb, eb_scale, eb_beta)
             lut(eb, site_lut, ls)  # L << 23 per pixel
-            # site: period coordinates q = (a · p) / w, then X = 2^-L · (P·frac(q) + c1) (see _wrap)
+            # site: period coordinates q = (a · p) / w, then X = 2^-L · (P·frac(q) + c1) (see _wrap);
+            # four float buffers in all (X in wz, Y in fl once they are free): more of a chunk stays cached
             aw(px, ax[0], py, ax[1], ax[2], qx)
             div(qx, wz, qx)
-            floor(qx, fl)
-            aw(qx, Px, fl, -Px, cx, X)
-            sub(Xi, ls, Xi)
             aw(px, ay[0], py, ay[1], ay[2], qy)
             div(qy, wz, qy)
+            floor(qx, fl)
+            aw(qx, Px, fl, -Px, cx, wz)
+            sub(wzi, ls, wzi)
             floor(qy, fl)
-            aw(qy, Py, fl, -Py, cy, Y)
-            sub(Yi, ls, Yi)
-            remap(site_atlas, X, Y, linear, site, replicate)
-            # detail: its period coordinates are affine in the site's
+            aw(qy, Py, fl, -Py, cy, fl)
+            sub(fli, ls, fli)
+            remap(site_atlas, wz, fl, linear, site, replicate)
+            # detail: its period coordinates are affine in the site's (X in qx, Y in qy)
             lut(eb, det_lut, ls)
             aw(qx, sdx, qx, 0.0, odx, qx)
-            floor(qx, fl)
-            aw(qx, Pdx, fl, -Pdx, cdx, X)
-            sub(Xi, ls, Xi)
+            floor(qx, wz)
+            aw(qx, Pdx, wz, -Pdx, cdx, qx)
+            sub(qxi, ls, qxi)
             aw(qy, sdy, qy, 0.0, ody, qy)
-            floor(qy, fl)
-            aw(qy, Pdy, fl, -Pdy, cdy, Y)
-            sub(Yi, ls, Yi)
-            remap(det_atlas, X, Y, linear, det, replicate)
+            floor(qy, wz)
+            aw(qy, Pdy, wz, -Pdy, cdy, qy)
+            sub(qyi, ls, qyi)
+            remap(det_atlas, qx, qy, linear, det, replicate)
             mul(site, det, oc, 1.0 / 128.0)
         out: U8 = b["out"]
         return out
