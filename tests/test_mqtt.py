@@ -266,6 +266,27 @@ async def next_command(link: GroundLink, timeout: float = 3.0) -> Any:
         return await anext(link.commands())
 
 
+async def test_a_cancel_absorbed_by_a_failing_session_still_ends_the_link() -> None:
+    # asyncio's task group turns a cancel that meets a failing child into that child's error: the
+    # link must still stop, not reconnect for ever (a shutdown that hung the test run once)
+    link = GroundLink(link_config(reconnect_min_s=0.01, reconnect_max_s=0.02))
+    entered = asyncio.Event()
+
+    async def session() -> None:
+        entered.set()
+        try:
+            await asyncio.sleep(30)
+        except asyncio.CancelledError:
+            raise ExceptionGroup("session", [aiomqtt.MqttError("connection lost while stopping")]) from None
+
+    link._session = session  # type: ignore[method-assign]
+    task = asyncio.create_task(link.run())
+    await asyncio.wait_for(entered.wait(), 2)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await asyncio.wait_for(task, 2)
+
+
 @pytest.mark.mqtt
 async def test_status_is_retained_rate_limited_and_newest(brokers: Callable[..., Broker]) -> None:
     b = brokers()

@@ -368,6 +368,11 @@ class GroundLink:
                 self._log.error("MQTT: unexpected error, reconnecting", exc_info=eg.exceptions[0])
             finally:
                 self._connected.clear()
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():
+                # a cancel that met a failing session comes out of the task group as that failure:
+                # it must still end the link (else the service's shutdown waits on it for ever)
+                raise asyncio.CancelledError
             if self._session_was_up:  # a fresh outage: backoff from the start; already reported
                 delays = backoff_delays(cfg.reconnect_min_s, cfg.reconnect_max_s, self._rng)
                 failures = 1
