@@ -266,25 +266,31 @@ async def next_command(link: GroundLink, timeout: float = 3.0) -> Any:
         return await anext(link.commands())
 
 
-async def test_a_cancel_absorbed_by_a_failing_session_still_ends_the_link() -> None:
-    # asyncio's task group turns a cancel that meets a failing child into that child's error: the
-    # link must still stop, not reconnect for ever (a shutdown that hung the test run once)
-    link = GroundLink(link_config(reconnect_min_s=0.01, reconnect_max_s=0.02))
-    entered = asyncio.Event()
+@pytest.mark.mqtt
+@pytest.mark.parametrize("loop", ["fails when cancelled", "swallows a cancel"])
+async def test_stopping_while_a_loop_misbehaves_still_stops(brokers: Callable[..., Broker], loop: str) -> None:
+    # a loop that fails as it is cancelled (a publish cut short by the stop) must not turn the stop
+    # into a reconnect (asyncio's task group would hand back that failure in place of the cancel), and
+    # one that swallows a cancel (as Python 3.11's wait_for can) must not hold the stop for ever
+    b = brokers()
+    link = GroundLink(link_config(b.port, reconnect_min_s=0.01, reconnect_max_s=0.02))
 
-    async def session() -> None:
-        entered.set()
+    async def outbound(client: aiomqtt.Client) -> None:
         try:
             await asyncio.sleep(30)
         except asyncio.CancelledError:
-            raise ExceptionGroup("session", [aiomqtt.MqttError("connection lost while stopping")]) from None
+            if loop == "fails when cancelled":
+                raise aiomqtt.MqttError("publish cut short by the stop") from None
+        await asyncio.sleep(30)  # swallowed: runs on until cancelled again
 
-    link._session = session  # type: ignore[method-assign]
+    link._outbound = outbound  # type: ignore[method-assign]
     task = asyncio.create_task(link.run())
-    await asyncio.wait_for(entered.wait(), 2)
+    await link.wait_connected(5.0)
     task.cancel()
     with pytest.raises(asyncio.CancelledError):
-        await asyncio.wait_for(task, 2)
+        await asyncio.wait_for(task, 3.0)
+    async with ground(b, "companion/t1/status") as late:  # and it said goodbye on the way out
+        assert (await late.next("companion/t1/status"))["online"] is False
 
 
 @pytest.mark.mqtt

@@ -63,6 +63,23 @@ _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
 
 
+async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: float = 0.3) -> None:
+    """Cancel the tasks and wait until they have ended (their errors are theirs: not raised here).
+
+    The cancel is repeated: on Python 3.11 `asyncio.wait_for` (inside aiomqtt's publish) can swallow a
+    cancel that arrives as its operation completes, and a loop that swallowed one would run on."""
+    for _ in range(attempts):
+        pending = [t for t in tasks if not t.done()]
+        if not pending:
+            break
+        for t in pending:
+            t.cancel()
+        await asyncio.wait(pending, timeout=wait_s)
+    for t in tasks:  # retrieve the errors of the ended ones (no "exception was never retrieved")
+        if t.done() and not t.cancelled():
+            t.exception()
+
+
 class GroundLinkError(CompanionError):
     """The ground link is misconfigured, or not connected in time."""
 
@@ -368,11 +385,6 @@ class GroundLink:
                 self._log.error("MQTT: unexpected error, reconnecting", exc_info=eg.exceptions[0])
             finally:
                 self._connected.clear()
-            task = asyncio.current_task()
-            if task is not None and task.cancelling():
-                # a cancel that met a failing session comes out of the task group as that failure:
-                # it must still end the link (else the service's shutdown waits on it for ever)
-                raise asyncio.CancelledError
             if self._session_was_up:  # a fresh outage: backoff from the start; already reported
                 delays = backoff_delays(cfg.reconnect_min_s, cfg.reconnect_max_s, self._rng)
                 failures = 1
@@ -409,16 +421,24 @@ class GroundLink:
                            cfg.username or "anonymous", " (TLS)" if self._tls else "")
             self._status_dirty = self._status is not None  # refresh the retained status at once
             self._next_status_t = -math.inf
+            # two loops, not a TaskGroup: a group hands back a loop's error in place of a cancel that
+            # meets it, and the link would then reconnect instead of stopping (a shutdown that hangs)
+            loops = [asyncio.create_task(self._outbound(client), name="mqtt-outbound"),
+                     asyncio.create_task(self._inbound(client), name="mqtt-inbound")]
             try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self._outbound(client), name="mqtt-outbound")
-                    tg.create_task(self._inbound(client), name="mqtt-inbound")
+                done, _ = await asyncio.wait(loops, return_when=asyncio.FIRST_COMPLETED)
             except asyncio.CancelledError:
                 self._connected.clear()
+                await _stop(loops)
                 with contextlib.suppress(aiomqtt.MqttError, OSError):
                     await client.publish(self.topics.status, self.offline_payload, qos=1, retain=True,
                                          timeout=OFFLINE_PUBLISH_TIMEOUT_S)
                 raise
+            await _stop(loops)
+            for t in done:
+                if (exc := t.exception()) is not None:
+                    raise exc
+            raise aiomqtt.MqttError(f"{next(iter(done)).get_name()} ended")
         finally:
             self._connected.clear()
             with contextlib.suppress(aiomqtt.MqttError, OSError):
