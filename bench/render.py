@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from companion.geometry import r_world_cam
-from companion.sim.render import Renderer, SensorEffects
+from companion.sim.render import Renderer, SensorEffects, pixel_rays
 from companion.sim.world import SKY_GREY, World
 from companion.vision.camera import CameraModel, load_camera
 from companion.vision.undistort import Undistorter
@@ -42,12 +42,7 @@ class NaiveRenderer:
     def __init__(self, cam: CameraModel, world: World) -> None:
         self.cam, self.world = cam, world
         self.vv, self.uu = np.nonzero(cam.valid_mask())
-        px = np.stack([self.uu, self.vv], 1).astype(np.float64)
-        self.rays, _ = cam.unproject(px)
-        ju = cam.unproject(px + np.array([1.0, 0.0]))[0] - self.rays
-        jv = cam.unproject(px + np.array([0.0, 1.0]))[0] - self.rays
-        a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
-        self.alpha = np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
+        self.rays, self.alpha = pixel_rays(cam, np.stack([self.uu, self.vv], 1).astype(np.float64))
 
     def render(self, pos: list[float], roll: float, pitch: float, yaw: float) -> np.ndarray:
         d = self.rays @ r_world_cam(roll, pitch, yaw).T

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.geometry import r_world_cam
-from companion.sim.render import Renderer, SensorEffects
+from companion.sim.render import Renderer, SensorEffects, pixel_rays
 from companion.sim.world import (
     SKY_GREY,
     LayerSpec,
@@ -162,15 +162,6 @@ def test_box_objects_and_height(fisheye, default_world) -> None:
         w.move_object("nothing", 0, 0, 0)
 
 
-def _pixel_rays(cam, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit rays of pixels and their angular size (largest singular value of d(ray)/d(pixel))."""
-    rays, _ = cam.unproject(px)
-    ju = cam.unproject(px + np.array([1.0, 0.0]))[0] - rays
-    jv = cam.unproject(px + np.array([0.0, 1.0]))[0] - rays
-    a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
-    return rays, np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
-
-
 def test_ground_pipeline_matches_per_point_sampling(fisheye) -> None:
     # the packed float32 pipeline against the world's own float64 sampler at the rays' ground points
     w = World.default()
@@ -183,7 +174,7 @@ def test_ground_pipeline_matches_per_point_sampling(fisheye) -> None:
         img = r.render(pos, roll, pitch, yaw)
         pick = rng.choice(vv.size, 4000, replace=False)
         px = np.stack([uu[pick], vv[pick]], 1).astype(np.float64)
-        rays, alpha = _pixel_rays(fisheye, px)
+        rays, alpha = pixel_rays(fisheye, px)
         d = rays @ r_world_cam(roll, pitch, yaw).T
         ok = d[:, 2] > 0.2  # ground well below the horizon
         h = -pos[2]

@@ -556,6 +556,16 @@ def _wrap(q: F32, period: float, c1: float, fl: F32, X: F32, Xi: NDArray[np.int3
     np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
 
 
+def pixel_rays(camera: CameraModel, px: F64) -> tuple[F64, F64]:
+    """Unit rays of pixels (N×2, image coordinates) and their angular size in radians: the largest
+    singular value of d(ray)/d(pixel), from forward differences (the footprint that picks a mip level)."""
+    rays, _ = camera.unproject(px)
+    ju = camera.unproject(px + np.array([1.0, 0.0]))[0] - rays
+    jv = camera.unproject(px + np.array([0.0, 1.0]))[0] - rays
+    a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
+    return rays, np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b))
+
+
 _PRECOMPUTED: dict[str, dict[str, Any]] = {}
 
 
@@ -605,14 +615,7 @@ def _precompute(camera: CameraModel) -> dict[str, Any]:
     rows = n // _COLS
     flat = v.astype(np.int64) * W + u
     px = np.stack([u, v], axis=1).astype(np.float64)
-    rays, _ = camera.unproject(px)
-    # angular size of a pixel: largest singular value of d(ray)/d(pixel) (forward differences)
-    ru, _ = camera.unproject(px + np.array([1.0, 0.0]))
-    rd, _ = camera.unproject(px + np.array([0.0, 1.0]))
-    ju, jv = ru - rays, rd - rays
-    a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
-    lam = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
-    alpha = np.sqrt(lam)
+    rays, alpha = pixel_rays(camera, px)
     theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
     # tile cones (axis, half-angle) holding the rays of each tile
     rt = rays.reshape(n_all, T * T, 3)
