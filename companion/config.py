@@ -69,6 +69,9 @@ class VisionConfig(Section):
     ambiguity_separation_m_per_m: float = P(0.08, "hypotheses further apart than this (per metre of height) count as distinct", "m/m", gt=0.0, le=2.0)
     repeat_hamming: int = P(50, "a feature with two candidates this close, far apart on the ground, counts as repeated", "bits", ge=0, le=256)
     repetition_fraction: float = P(0.2, "share of features with a distant look-alike (in the keyframe, or among those the ratio test rejected) above which a failed fit is reported 'ambiguous'", "", gt=0.0, le=1.0)
+    tilt_refine: bool = P(True, "refine each rigid fit with a roll/pitch correction of the live frame (an attitude bias, an attitude from another instant than the exposure, a camera mount that is not level move the wide-angle ground points more than the central ones, which a rigid fit cannot absorb)", "")
+    tilt_max_deg: float = P(4.0, "largest roll/pitch correction the refinement may find; beyond it the rigid fit is kept", "deg", gt=0.0, le=20.0)
+    tilt_prior_deg: float = P(2.0, "spread of the attitude error the refinement expects (a prior that pulls the correction towards zero)", "deg", gt=0.0, le=20.0)
     gate_radius_m_per_m: float = P(0.25, "match gating radius around a predicted offset, per metre of height (0 disables)", "m/m", ge=0.0, le=5.0)
     gate_yaw_tolerance_deg: float = P(10.0, "yaw uncertainty allowed by the match gate when the predicted yaw is known", "deg", ge=0.0, le=90.0)
 
@@ -129,7 +132,8 @@ class ControlConfig(Section):
     height_kp: float = P(1.0, "height hold gain", "1/s", ge=0.0, le=10.0)
     return_speed_m_s: float = P(2.0, "speed of the RETURN leg flown on the state estimate", "m/s", gt=0.0, le=15.0)
     return_arrive_m: float = P(0.5, "RETURN ends within this distance of the landing start point", "m", gt=0.0, le=10.0)
-    yaw_kp: float = P(0.0, "yaw alignment gain (0 keeps the heading)", "1/s", ge=0.0, le=5.0)
+    yaw_kp: float = P(1.0, "heading alignment gain while the companion flies the landing: the vehicle turns to the heading its keyframes were recorded with, so the camera sees the ground as it did at takeoff (an unknown camera mount tilt, lens error and the ground's relief then cancel between keyframe and live frame); 0 keeps the heading the vehicle comes home with", "1/s", ge=0.0, le=5.0)
+    yaw_rate_max_dps: float = P(30.0, "fastest turn of the heading alignment", "deg/s", gt=0.0, le=180.0)
 
 
 class SafetyConfig(Section):

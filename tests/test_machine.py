@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -545,3 +546,28 @@ def test_a_pilot_mode_before_guided_was_seen_is_the_pilots() -> None:
     out = m.step(inp(t + 0.07, h=8.0, vehicle=vs(t + 0.07, mode=FlightMode.LOITER, h=8.0, ne=(1.0, 1.0))))
     assert out.transition is not None and out.transition.event is Event.PILOT_OVERRIDE
     assert out.transition.action is Action.RELEASE_TO_PILOT
+
+
+def test_the_landing_turns_the_vehicle_to_its_keyframes_heading() -> None:
+    """Home with another heading than at takeoff: the setpoints turn the vehicle back to the keyframes'
+    heading (shortest way, bounded rate), and stop turning once it is there or on the ground's last
+    centimetres; yaw_kp 0 keeps the heading."""
+    def heading_step(m: LandingMachine, t: float, yaw: float, h: float = 5.0) -> float:
+        v = vs(t, h=h)
+        v = dataclasses.replace(v, attitude=Attitude(t, 0.0, 0.0, yaw))
+        out = m.step(inp(t, h=h, vehicle=v, vision=fix(t, h=h)))
+        assert out.setpoint is not None
+        return out.setpoint.yaw_rate
+
+    limit = math.radians(CFG.control.yaw_rate_max_dps)
+    m = machine_in(S.DESCEND_MATCH)
+    assert heading_step(m, 100.1, math.radians(170.0)) == pytest.approx(-limit)  # 170° left: turn back right
+    assert heading_step(m, 100.2, math.radians(-170.0)) == pytest.approx(limit)  # across ±180°: the short way
+    assert heading_step(m, 100.3, math.radians(5.0)) == pytest.approx(-CFG.control.yaw_kp * math.radians(5.0))
+    assert heading_step(m, 100.4, 0.0) == 0.0
+    m = machine_in(S.FINAL_DESCENT)
+    assert heading_step(m, 100.1, 1.0, h=0.1) == 0.0  # the last centimetres: no turn into the ground
+    still = LandingMachine(Config(control={"yaw_kp": 0.0}))
+    still.set_teach(teach())
+    still.state, still.takeover_at, still.guided_seen = S.DESCEND_MATCH, 100.0, True
+    assert heading_step(still, 100.1, 1.0) == 0.0

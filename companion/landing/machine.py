@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.geometry import rot_2d, vertical_height
+from companion.geometry import rot_2d, vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
 from companion.teach.model import KeyframeInfo, TeachSummary
@@ -46,6 +46,8 @@ ACTIVE = frozenset({S.RETURN, S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FI
 RTL_MODES = frozenset({FlightMode.RTL, FlightMode.AUTO_RTL, FlightMode.SMART_RTL})
 #: states in which the vision runs (the app flies, or it tells the autopilot where the target is)
 LOCATING = ACTIVE | {S.TARGET}
+#: states whose setpoints turn the vehicle to its keyframes' heading (control.yaw_kp)
+STEERED = frozenset({S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FINAL_DESCENT})
 #: the final descent counts as at the touchdown gate height within this margin above it (m)
 GATE_BAND_M = 0.05
 #: the vehicle counts as standing when its height is within this of the takeoff keyframe's height (m)
@@ -406,11 +408,14 @@ class LandingMachine:
         out.state = self.state
         if self.state not in ACTIVE:
             out.setpoint = None
+        elif out.setpoint is not None:
+            out.setpoint = self._with_heading(inp, out.setpoint)
         pos = self.position_estimate()
         tgt = self.target()
         out.info.update({
             "state": self.state.value, "height_m": self._height,
             "error_m": None if pos is None else float(np.hypot(*(tgt - pos))),
+            "rel_ne": None if pos is None else [round(float(x), 4) for x in pos - tgt],
             "judgement": self.bias.judgement(inp.now, self.cfg.safety.recently_lost_s,
                                              self.cfg.safety.fix_timeout_s).value,
             "consensus": self.last_consensus, "keyframe": self.last_vision_kf,
@@ -470,6 +475,7 @@ class LandingMachine:
         self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
         self.fresh_fix = self.last_gate.accepted
         out.info["innovation_m"] = self.last_gate.innovation_m
+        out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
         out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
 
     # ---- faults (any active state) -----------------------------------------------------------------
@@ -799,6 +805,21 @@ class LandingMachine:
         usable = inp.range is not None and inp.range.usable
         return (usable and self._height <= ground + GROUND_CONTACT_MARGIN_M) or \
             (not usable and self._near_ground(inp))
+
+    def _with_heading(self, inp: Inputs, sp: Setpoint) -> Setpoint:
+        """The setpoint with a yaw rate that turns the vehicle to its keyframes' heading (control.yaw_kp):
+        the keyframe being matched, else the lowest one. Not on the ground's last centimetres (a turn
+        there scrubs the legs and delays the land detector) and not without an attitude."""
+        c = self.cfg.control
+        v = inp.vehicle
+        if c.yaw_kp <= 0.0 or v is None or self.teach is None or not self.teach.keyframes or self._near_ground(inp) \
+                or self.state not in STEERED or not math.isfinite(v.attitude.yaw):
+            return sp
+        kfs = self.teach.keyframes
+        kf = next((k for k in kfs if k.index == self.last_vision_kf), kfs[0])
+        limit = math.radians(c.yaw_rate_max_dps)
+        rate = float(np.clip(c.yaw_kp * wrap_pi(kf.yaw - v.attitude.yaw), -limit, limit))
+        return Setpoint(sp.north, sp.east, sp.down, rate)
 
     def _near_ground(self, inp: Inputs) -> bool:
         """Final descent below the last visual height, or inside the rangefinder's dead zone near the ground."""

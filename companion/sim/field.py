@@ -75,6 +75,10 @@ class Timing(Component):
     range_latency_s: float = 0.01
     range_jitter_s: float = 0.002
 
+    #: what the camera's documentation gives and a user configures (camera.latency_s): the middle of
+    #: the range the true latency is drawn from, so the app's alignment is up to ±25 ms off
+    NOMINAL_CAMERA_LATENCY_S: ClassVar[float] = 0.055
+
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
         "camera_latency_s": (0.03, 0.08), "camera_jitter_s": (0.001, 0.005),
         "attitude_hz": (50.0, 50.0), "attitude_latency_s": (0.01, 0.03), "attitude_jitter_s": (0.001, 0.005),

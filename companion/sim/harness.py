@@ -252,6 +252,7 @@ class SimHarness:
         self._jumped: set[int] = set()
         self._camera_failed: set[int] = set()
         self._pilot_lands_at: float | None = None
+        self.exposure_truth: Any = None
 
     # ---- the pilot ----------------------------------------------------------------------------------
     def mission(self) -> list[MissionItem]:
@@ -456,6 +457,7 @@ class SimHarness:
         f = self.field
         tr = v.truth() if f.timing is None else \
             v.truth_at(t_arr - f.timing.camera_latency_s - abs(float(self._cam_rng.normal(0.0, f.timing.camera_jitter_s))))
+        self.exposure_truth = tr  #: the true state at the newest frame's exposure (records, diagnosis)
         if tr.t >= v.t - 1e-9:  # now: the current pose, which carries the scene faults' wobble
             roll, pitch, yaw, rates = v.roll, v.pitch, v.yaw, v.rates.copy()
         else:  # the history holds the physics' attitude: the wobble (of now) added on top

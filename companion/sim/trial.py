@@ -18,10 +18,21 @@ from typing import IO, Any, cast
 from companion.app import App
 from companion.app.recorder import open_file
 from companion.config import Config
+from companion.sim.field import Timing
 from companion.landing.machine import Command
 from companion.sim.harness import RealtimeSim, Scenario, SimHarness, baseline_error
 from companion.vision.camera import calibration_hash
 from companion.vision.localizer import Localizer
+
+
+def with_camera_latency(cfg: Config, h: SimHarness) -> Config:
+    """The app configured for the simulated camera as a user configures a real one: camera.latency_s
+    from the camera's documentation (field: Timing.NOMINAL_CAMERA_LATENCY_S, not the drawn true value;
+    ideal: 0, its frames show the pose of their time stamp). A latency set in `cfg` is kept."""
+    if "latency_s" in cfg.camera.model_fields_set:
+        return cfg
+    nominal = 0.0 if h.field.timing is None else Timing.NOMINAL_CAMERA_LATENCY_S
+    return cfg.model_copy(update={"camera": cfg.camera.model_copy(update={"latency_s": nominal})})
 
 
 def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = None, realtime: bool = False,
@@ -37,6 +48,7 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         sc = replace(sc, rtl_alt_final_m=0.0, autopilot_precland=True)
     t_wall = time.perf_counter()
     h = SimHarness(sc, fps=cfg.camera.fps, range_min_m=cfg.rangefinder.min_m)
+    cfg = with_camera_latency(cfg, h)
     out_dir = out_dir or Path("runs/sim")
     out_dir.mkdir(parents=True, exist_ok=True)
     store = out_dir / "teach.sqlite"
@@ -50,6 +62,9 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         v = h.vehicle
         rec["truth"] = [float(v.pos[0]), float(v.pos[1]), v.height_above_ground()]
         rec["sim_t"] = v.t
+        et = h.exposure_truth
+        if et is not None and rec.get("seq") is not None:  # the true pose of this step's frame at its exposure
+            rec["truth_exposure"] = [round(float(et.position[0]), 4), round(float(et.position[1]), 4), round(et.t, 4)]
         h.app_state = str(rec["state"])
         records.append(rec)
         if on_frame is not None:

@@ -30,6 +30,7 @@ from companion.vision.features import (
 )
 from companion.vision.ground import ground_points
 from companion.vision.rigid import RigidFit, ransac_rigid
+from companion.vision.tilt import refine_tilt
 from companion.vision.undistort import Undistorter
 
 #: Attitudes tilted further than this are refused (the flat-ground projection is meaningless).
@@ -67,11 +68,15 @@ class GroundFeatures:
 
 @dataclass(frozen=True)
 class LiveFeatures:
-    """A live frame reduced to what matching needs (keypoints whose ray meets the ground)."""
+    """A live frame reduced to what matching needs (keypoints whose ray meets the ground), with the
+    rays and the attitude its ground points were computed from (for the tilt refinement)."""
 
     px: NDArray[np.float32]
     ground: NDArray[np.float64]
     descriptors: NDArray[np.uint8]
+    rays: NDArray[np.float32] | None = None
+    roll: float = 0.0
+    pitch: float = 0.0
 
     def __len__(self) -> int:
         return int(self.descriptors.shape[0])
@@ -234,11 +239,12 @@ class Localizer:
         if problem:
             return NoFix(t, NoFixReason.INVALID_HEIGHT, detail=problem)
         px, desc = self.features(frame.image)
-        _, ground, valid = self._ground(px, attitude.roll, attitude.pitch, float(height_m))
+        rays, ground, valid = self._ground(px, attitude.roll, attitude.pitch, float(height_m))
         n = int(np.count_nonzero(valid))
         if n < self.cfg.min_features:
             return NoFix(t, NoFixReason.TOO_FEW_FEATURES, detail=f"{n} features in the frame")
-        return LiveFeatures(px=px[valid], ground=ground[valid], descriptors=desc[valid])
+        return LiveFeatures(px=px[valid], ground=ground[valid], descriptors=desc[valid], rays=rays[valid],
+                            roll=float(attitude.roll), pitch=float(attitude.pitch))
 
     def threshold_m(self, height_m: float) -> float:
         """RANSAC inlier distance on the ground at this height."""
@@ -332,6 +338,11 @@ class Localizer:
         else:
             seed = ((int(frame.seq) & 0xFFFFFFFF) << 16) ^ (keyframe_index & 0xFFFF)
             fit = self.fit(live.ground[m.query], keyframe.ground[m.train], height_m, seed)
+            if fit is not None and self.cfg.tilt_refine and live.rays is not None:
+                fit = refine_tilt(fit, live.rays[m.query], live.roll, live.pitch, height_m, keyframe.ground[m.train],
+                                  self.threshold_m(height_m), max_tilt_rad=math.radians(self.cfg.tilt_max_deg),
+                                  prior_rad=math.radians(self.cfg.tilt_prior_deg),
+                                  sigma_floor_m=0.5 * height_m / self.focal_px)
             res = self.judge(fit, n, height_m, t, keyframe_index)
         if isinstance(res, NoFix) and res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
             why = self.repetition_problem(m, keyframe)

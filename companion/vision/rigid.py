@@ -43,6 +43,9 @@ class RigidFit:
     best_support: int
     alt_support: int
     alt_t: F64
+    #: roll and pitch correction (rad) of the live frame found by vision.tilt.refine_tilt (0: rigid only)
+    droll: float = 0.0
+    dpitch: float = 0.0
 
     @property
     def n_inliers(self) -> int:
