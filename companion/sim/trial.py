@@ -18,8 +18,8 @@ from typing import IO, Any, cast
 from companion.app import App
 from companion.app.recorder import open_file
 from companion.config import Config
-from companion.sim.field import Timing
 from companion.landing.machine import Command
+from companion.sim.field import Timing
 from companion.sim.harness import RealtimeSim, Scenario, SimHarness, baseline_error
 from companion.vision.camera import calibration_hash
 from companion.vision.localizer import Localizer
