@@ -70,8 +70,9 @@ class VisionConfig(Section):
     repeat_hamming: int = P(50, "a feature with two candidates this close, far apart on the ground, counts as repeated", "bits", ge=0, le=256)
     repetition_fraction: float = P(0.2, "share of features with a distant look-alike (in the keyframe, or among those the ratio test rejected) above which a failed fit is reported 'ambiguous'", "", gt=0.0, le=1.0)
     tilt_refine: bool = P(True, "refine each rigid fit with a roll/pitch correction of the live frame (an attitude bias, an attitude from another instant than the exposure, a camera mount that is not level move the wide-angle ground points more than the central ones, which a rigid fit cannot absorb)", "")
-    tilt_max_deg: float = P(4.0, "largest roll/pitch correction the refinement may find; beyond it the rigid fit is kept", "deg", gt=0.0, le=20.0)
-    tilt_prior_deg: float = P(2.0, "spread of the attitude error the refinement expects (a prior that pulls the correction towards zero)", "deg", gt=0.0, le=20.0)
+    tilt_height_ratio: float = P(0.2, "the tilt refinement runs only when the live frame's and the keyframe's heights differ by at most this fraction: between views from different heights a sloped or uneven ground looks like a tilt, and the refinement would trade it for a wrong position", "", ge=0.0, le=1.0)
+    tilt_max_deg: float = P(8.0, "largest roll/pitch correction the refinement may find; beyond it the rigid fit is kept (a mount tilted 2° seen from the opposite heading is 4° off relative to its keyframe, plus the attitude errors)", "deg", gt=0.0, le=20.0)
+    tilt_prior_deg: float = P(3.0, "spread of the attitude error the refinement expects (a prior that pulls the correction towards zero)", "deg", gt=0.0, le=20.0)
     gate_radius_m_per_m: float = P(0.25, "match gating radius around a predicted offset, per metre of height (0 disables)", "m/m", ge=0.0, le=5.0)
     gate_yaw_tolerance_deg: float = P(10.0, "yaw uncertainty allowed by the match gate when the predicted yaw is known", "deg", ge=0.0, le=90.0)
 

@@ -243,7 +243,7 @@ class Outputs:
     target: LandingTarget | None = None
     transition: Transition | None = None
     messages: list[tuple[Severity, str]] = field(default_factory=list)
-    info: dict[str, float | str | None] = field(default_factory=dict)
+    info: dict[str, float | str | list[float] | None] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)

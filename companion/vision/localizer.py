@@ -338,7 +338,8 @@ class Localizer:
         else:
             seed = ((int(frame.seq) & 0xFFFFFFFF) << 16) ^ (keyframe_index & 0xFFFF)
             fit = self.fit(live.ground[m.query], keyframe.ground[m.train], height_m, seed)
-            if fit is not None and self.cfg.tilt_refine and live.rays is not None:
+            if fit is not None and self.cfg.tilt_refine and live.rays is not None and \
+                    abs(height_m / keyframe.height_m - 1.0) <= self.cfg.tilt_height_ratio:
                 fit = refine_tilt(fit, live.rays[m.query], live.roll, live.pitch, height_m, keyframe.ground[m.train],
                                   self.threshold_m(height_m), max_tilt_rad=math.radians(self.cfg.tilt_max_deg),
                                   prior_rad=math.radians(self.cfg.tilt_prior_deg),

@@ -31,7 +31,7 @@ F64 = NDArray[np.float64]
 _EPS = 1e-4
 #: Gauss-Newton iterations; the first ones take matches within LOOSE × threshold (the rigid fit's
 #: inliers lose the wide-angle matches the correction is meant to bring back)
-_ITERATIONS = 4
+_ITERATIONS = 6
 _LOOSE = 2.0
 
 
@@ -111,5 +111,5 @@ def _normal_inverse(jac: F64, sigma: float, sigma2: float) -> F64 | None:
         inv = np.linalg.inv(a)
     except np.linalg.LinAlgError:
         return None
-    cov: F64 = inv * (sigma2 / (sigma * sigma))
+    cov: F64 = np.asarray(inv * (sigma2 / (sigma * sigma)), dtype=np.float64)
     return cov if np.all(np.isfinite(cov)) else None
