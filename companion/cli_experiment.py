@@ -1,6 +1,6 @@
 """`companion experiment NAME`: the thesis' chapter-4 experiments in the built-in simulator.
 
-NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, or all (every experiment
+NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, field-sweeps, or all (every experiment
 in one pool of worker processes, then docs/results.md), or safety (the fault matrix, then docs/safety.md). Each writes a markdown table, CSV files and PNG
 plots into --out/NAME; --json prints the table as one JSON object on the last line.
 """
@@ -128,7 +128,7 @@ def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Nam
     specs = [s for ss in plans.values() for s in ss]
     for s in specs:
         s.keep = args.keep
-        s.scenario = replace(s.scenario, profile=args.profile)
+        s.scenario = replace(s.scenario, profile=getattr(_module(s.experiment), "FIXED_PROFILE", args.profile))
     # the lens re-seen flights are the longest: start them first so the pool ends evenly
     specs.sort(key=lambda s: not s.post)
     for n in plans:

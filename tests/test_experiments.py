@@ -16,7 +16,15 @@ import pytest
 
 from companion.cli import main
 from companion.config import Config, ConfigError
-from companion.experiments import EXPERIMENTS, environments, failure_cases, lens, scene_change, sim_offsets
+from companion.experiments import (
+    EXPERIMENTS,
+    environments,
+    failure_cases,
+    field_sweeps,
+    lens,
+    scene_change,
+    sim_offsets,
+)
 from companion.experiments.data import ENVIRONMENTS, FT, DataMissing, climb_bearing, data_dir, lawn_world
 from companion.experiments.results_doc import write_results_doc
 from companion.experiments.runner import (
@@ -180,7 +188,7 @@ def fake_results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[dic
     env = environments.plan(3, tmp_path, d)
     lens.attach(env, 2)
     specs = [*sim_offsets.plan(2, tmp_path, d), *env, *scene_change.plan(2, tmp_path, d),
-             *failure_cases.plan(2, tmp_path, d)]
+             *failure_cases.plan(2, tmp_path, d), *field_sweeps.plan(2, tmp_path, d)]
     out: dict[str, list[dict[str, Any]]] = {}
     for r in run_specs(specs, jobs=1, fn=fake_trial, stream=io.StringIO()):
         out.setdefault(r["experiment"], []).append(r)
@@ -207,6 +215,11 @@ def test_analyses_compute_the_tables_and_targets(tmp_path: Path, fake_results: d
     fc = failure_cases.analyse(res["failure-cases"], tmp_path / "fc")
     for v in fc.summary["cases"].values():
         assert v["paired_mean_delta_cm"] == pytest.approx(20.0) and v["pairs_worse_off"] == 2
+    fs = field_sweeps.analyse(res["field-sweeps"], tmp_path / "fs")
+    assert [r[1] for r in fs.rows][:5] == ["0 ms, configured", "40 ms, configured", "80 ms, configured",
+                                           "150 ms, configured", "80 ms, not configured"]
+    assert all(r[2] == 2 for r in fs.rows) and fs.summary["latency_0"]["mean_m"] == pytest.approx(0.025)
+    assert all(s.scenario.profile == "field" for s in field_sweeps.plan(1, tmp_path))
     so = sim_offsets.analyse(res["sim-offsets"], tmp_path / "so")
     assert so.summary["mean_error_m"] == pytest.approx(0.025)
     md = write_report(so, tmp_path / "so")

@@ -517,3 +517,22 @@ def test_scene_effects_hook_reaches_the_world_and_the_renderer(monkeypatch: pyte
                                                                            renderer={"lod_bias": 1.0}))
     h = SimHarness(Scenario(seed=3, profile="field", field_off=["lens"]))
     assert seen["world"] == {"people": 3} and h.renderer.lod_bias == 1.0
+
+
+def test_a_scenario_can_set_field_parameters_and_the_homecoming_heading() -> None:
+    """Sweeps set a field parameter instead of drawing it, and the takeoff and fly-out headings; the other
+    draws (the EKF error, the wind) stay as the seed gives them; a wrong name is an error that names it."""
+    from companion.sim.harness import Scenario, SimHarness
+
+    base = SimHarness(Scenario(seed=3, profile="field"))
+    h = SimHarness(Scenario(seed=3, profile="field", field_set={"mount.tilt_deg": 1.5}, start_yaw_deg=10.0,
+                            fly_bearing_deg=190.0))
+    assert h.field.mount is not None and h.field.mount.tilt_deg == 1.5
+    assert base.field.mount is not None and h.field.mount.azimuth_deg == base.field.mount.azimuth_deg
+    assert h.field.estimator == base.field.estimator
+    assert math.degrees(h.fly_bearing) == pytest.approx(190.0)
+    assert math.degrees(h.vehicle.yaw) == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="no parameter 'tilt'"):
+        SimHarness(Scenario(seed=3, profile="field", field_set={"mount.tilt": 1.0}))
+    with pytest.raises(ValueError, match="'mount' is off"):
+        SimHarness(Scenario(seed=3, profile="field", field_off=["mount"], field_set={"mount.tilt_deg": 1.0}))

@@ -15,6 +15,7 @@ EXPERIMENTS: dict[str, str] = {
     "lens": "companion.experiments.lens",
     "scene-change": "companion.experiments.scene_change",
     "failure-cases": "companion.experiments.failure_cases",
+    "field-sweeps": "companion.experiments.field_sweeps",
 }
 
 #: experiments run only by name (not part of `all` and docs/results.md)

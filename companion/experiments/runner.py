@@ -76,12 +76,13 @@ class Report:
 
 def make_config(overrides: dict[str, dict[str, Any]], record_live: bool = False) -> Config:
     """The default configuration with `overrides` applied (validated like a configuration file)."""
-    data = Config().model_dump()
-    data["record"]["live_frames"] = "every_nth" if record_live else "none"
+    known = Config().model_dump()
+    data: dict[str, dict[str, Any]] = {"record": {"live_frames": "every_nth" if record_live else "none"}}
     for section, values in overrides.items():
-        if section not in data or not isinstance(data[section], dict):
+        if section not in known or not isinstance(known[section], dict):
             raise ConfigError(f"experiment overrides: unknown configuration section {section!r}")
-        data[section].update(values)
+        data.setdefault(section, {}).update(values)
+    # only what is overridden is set: the simulator then configures what it owns (the camera's latency)
     return config_from_dict(data, "experiment overrides")
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, ClassVar, TypeVar
 
 import cv2
@@ -316,6 +316,22 @@ class FieldProfile:
         if profile not in PROFILES:
             raise ValueError(f"unknown world profile {profile!r} (one of {', '.join(PROFILES)})")
         return cls() if profile == "ideal" else cls.draw(seed, off, scene)
+
+    def with_values(self, values: dict[str, float]) -> FieldProfile:
+        """These effects with some parameters set ("effect.parameter" -> value) instead of drawn; an effect
+        that is off, an unknown effect or parameter, or a non-finite value is an error that names it."""
+        out = self
+        for key, value in values.items():
+            name, _, param = key.partition(".")
+            comp = getattr(out, name, None) if name in EFFECTS else None
+            if comp is None:
+                raise ValueError(f"field value {key!r}: effect {name!r} is off or unknown (known: {', '.join(EFFECTS)})")
+            if param not in {f.name for f in fields(comp)}:
+                raise ValueError(f"field value {key!r}: {type(comp).__name__} has no parameter {param!r}")
+            if not math.isfinite(float(value)):
+                raise ValueError(f"field value {key!r} must be finite, got {value!r}")
+            out = replace(out, **{name: replace(comp, **{param: float(value)})})
+        return out
 
     def active(self) -> list[str]:
         """The names of the effects that are on."""

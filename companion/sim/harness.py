@@ -100,6 +100,10 @@ class Scenario:
     autopilot_precland: bool = False  # the autopilot's own precision landing on LANDING_TARGET (landing_target mode)
     profile: str = "ideal"  # world profile: "ideal" or "field" (companion.sim.field, docs/world.md)
     field_off: list[str] = field(default_factory=list)  # field effects switched off (names of field.EFFECTS)
+    #: field parameters set instead of drawn, "effect.parameter" -> value (e.g. "mount.tilt_deg": 2.0): sweeps
+    field_set: dict[str, float] = field(default_factory=dict)
+    start_yaw_deg: float | None = None  # heading on the ground at takeoff; random if None
+    fly_bearing_deg: float | None = None  # bearing of the fly-out leg (the heading it comes home with); random if None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -121,6 +125,10 @@ class SceneOptions:
 
     world: dict[str, Any] = field(default_factory=dict)
     renderer: dict[str, Any] = field(default_factory=dict)
+
+
+def _given(value: float | None, drawn: float) -> float:
+    return drawn if value is None else value
 
 
 def scene_effects(sc: Scenario) -> SceneOptions:
@@ -194,7 +202,7 @@ class SimHarness:
         self.fps = fps
         r = sc.rng()
         self.field = f = field_profile if field_profile is not None else \
-            FieldProfile.for_profile(sc.profile, sc.seed, sc.field_off, SCENE_EFFECTS)
+            FieldProfile.for_profile(sc.profile, sc.seed, sc.field_off, SCENE_EFFECTS).with_values(sc.field_set)
         scene = scene_effects(sc)
         self.world = world or build_world(sc, scene)
         #: the calibration the app loads; the renderer sees the true lens (field: another one)
@@ -211,7 +219,8 @@ class SimHarness:
         wind_from = sc.wind_from_deg if sc.wind_from_deg is not None else float(r.uniform(0, 360))
         offset = sc.offset_m if sc.offset_m is not None else float(r.uniform(1.0, 3.0))
         self.fly_out = sc.fly_out_m if sc.fly_out_m is not None else float(r.uniform(20.0, 50.0))
-        self.fly_bearing = float(r.uniform(0, 2 * math.pi))
+        bearing = float(r.uniform(0, 2 * math.pi))  # (drawn in any case: the later draws stay the same)
+        self.fly_bearing = bearing if sc.fly_bearing_deg is None else math.radians(sc.fly_bearing_deg)
         if f.estimator is not None and sc.offset_m is not None and field_profile is None:  # the GPS error's size
             f = self.field = replace(f, estimator=replace(f.estimator, pos_sigma_m=sc.offset_m))
         wind: Wind | FieldWind = Wind(sc.wind_m_s, sc.gust_m_s, wind_from, sc.seed) if f.wind is None else \
@@ -219,7 +228,7 @@ class SimHarness:
         self.vehicle = SimVehicle(wind=wind, drift=GpsDrift(offset, 45.0, sc.seed),
                                   params=VehicleParams(rtl_alt_final_m=sc.rtl_alt_final_m, rtl_alt_m=sc.climb_to_m,
                                                       plnd_enabled=sc.autopilot_precland),
-                                  seed=sc.seed, start_yaw_deg=float(r.uniform(0, 360)),
+                                  seed=sc.seed, start_yaw_deg=_given(sc.start_yaw_deg, float(r.uniform(0, 360))),
                                   ground_height=self.world.height_at, field_profile=f)
         tm = f.timing
         self.range_clock = None if tm is None else \

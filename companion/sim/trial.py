@@ -15,6 +15,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import IO, Any, cast
 
+import numpy as np
+
 from companion.app import App
 from companion.app.recorder import open_file
 from companion.config import Config
@@ -169,6 +171,7 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
     fallback = "FALLBACK" in states
     handoffs = [ho for a in lives for ho in a.result.handoffs]
     disarm_err = h.disarm_error()
+    fix_errs = accepted_fix_errors(records, h.takeoff_point())
     res: dict[str, Any] = {
         "landing_error_m": None if err is None else round(err, 4),
         "baseline_error_m": None if not math.isfinite(base) else round(base, 4),
@@ -197,12 +200,33 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         "gcs_texts_dropped": sum(a.result.texts_dropped for a in lives),
         "interrupted": interrupted,
         "landing_mode": cfg.landing.mode, "landing_targets": h.vehicle.landing_targets,
+        "fixes_accepted": len(fix_errs),
+        "wrong_fixes_accepted": sum(1 for e in fix_errs if e > WRONG_FIX_M),
+        "accepted_fix_error_median_m": None if not fix_errs else round(float(np.median(fix_errs)), 4),
+        "accepted_fix_error_p95_m": None if not fix_errs else round(float(np.percentile(fix_errs, 95)), 4),
     }
     (out_dir / "landing.json").write_text(json.dumps(res | {"scenario": _scenario_dict(sc)}, indent=2))
     if report:
         from companion.report.landing_report import write_report
         write_report(out_dir / "landing.png", records, res, h.world)
     return res
+
+
+#: an accepted fix further than this from the truth is a wrong fix (the landing acceptance counts them)
+WRONG_FIX_M = 0.5
+
+
+def accepted_fix_errors(records: list[dict[str, Any]], takeoff: Any) -> list[float]:
+    """Distance (m) between each fix the estimator accepted (the vehicle's position relative to the
+    takeoff point it implies) and the truth at that frame's exposure."""
+    t0 = np.asarray(takeoff, dtype=float)[:2]
+    out = []
+    for r in records:
+        rel, tr = r.get("fix_rel_ne"), r.get("truth_exposure")
+        if "fix" not in r or r.get("gated_out") != "no" or rel is None or tr is None:
+            continue
+        out.append(float(np.hypot(rel[0] - (tr[0] - t0[0]), rel[1] - (tr[1] - t0[1]))))
+    return out
 
 
 def _median(xs: list[float]) -> float | None:
