@@ -88,6 +88,11 @@ class TeachConfig(Section):
     max_body_rate_dps: float = P(60.0, "frames taken above this body rate are skipped (motion blur)", "deg/s", gt=0.0, le=1000.0)
     max_tilt_deg: float = P(25.0, "frames taken above this tilt are skipped", "deg", gt=0.0, le=60.0)
     fov_shift_fraction: float = P(0.2, "extra keyframe when the view moved sideways by this fraction of its footprint", "", gt=0.0, le=2.0)
+    descent_keyframes: bool = P(True, "during the landing, keep a live frame as an extra keyframe (anchored by its accepted fix) where no teach keyframe covers the spot below: after a sideways climb the teach's keyframes at 2-4 m were taken metres to the side and stop matching there", "")
+    descent_keyframe_min_m: float = P(2.0, "no extra landing keyframe below this height (lower, the takeoff's own keyframes are over the spot)", "m", gt=0.0, le=50.0)
+    descent_keyframe_ratio: float = P(0.8, "a new landing keyframe only below this fraction of the height of the last one", "", gt=0.1, lt=1.0)
+    descent_keyframe_consensus: float = P(0.5, "the fix that anchors a landing keyframe needs at least this consensus", "", gt=0.0, le=1.0)
+    descent_keyframe_coverage: float = P(0.5, "a landing keyframe is kept only where the best teach keyframe's view of the spot scores below this (keyframe_order's coverage score)", "", gt=0.0, le=1.0)
     learnability_min: float = P(0.35, "home learnability score below which the GCS is warned", "", ge=0.0, le=1.0)
     store_dir: str = P("/var/lib/companion/teach", "folder of the keyframe store", "path")
 

@@ -136,6 +136,9 @@ class Fix:
     rms_m: float
     cov: NDArray[np.float64]
     height_m: float
+    #: roll and pitch correction (rad) the fit found for the live frame (vision.tilt_refine; 0: rigid)
+    droll: float = 0.0
+    dpitch: float = 0.0
 
 
 class NoFixReason(enum.Enum):

@@ -571,3 +571,39 @@ def test_the_landing_turns_the_vehicle_to_its_keyframes_heading() -> None:
     still.set_teach(teach())
     still.state, still.takeover_at, still.guided_seen = S.DESCEND_MATCH, 100.0, True
     assert heading_step(still, 100.1, 1.0) == 0.0
+
+
+def _sideways_teach() -> TeachSummary:
+    """A diagonal climb: above 1 m every keyframe was taken 1.5 × its height to the north."""
+    kfs = [KeyframeInfo(i, h, 0.0, 0.0, 0.0, 0.0, 0.0, -h, float(i), anchor_n=1.5 * h if h > 1.0 else 0.0)
+           for i, h in enumerate([0.25, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 7.5])]
+    return TeachSummary(tuple(kfs), 0.0, 0.0, 0.8)
+
+
+def test_landing_keyframes_fill_the_gap_a_sideways_climb_leaves() -> None:
+    """Over the spot at 4 m after a diagonal climb no teach keyframe covers the view below: a strong
+    accepted fix asks for this frame as a landing keyframe (anchored where the fix says, heading from the
+    fix), which the next frames at 3 m then match; over a vertical climb's keyframes none is asked for."""
+    m = machine_in(S.DESCEND_MATCH)
+    m.set_teach(_sideways_teach())
+    m.state, m.takeover_at = S.DESCEND_MATCH, 100.0
+    kf5 = m.teach.keyframes[5]  # 4 m, 6 m north: the fix says the camera is 6 m south of it
+    out = m.step(inp(100.1, h=4.0, vision=Fix(100.1, kf5.index, -6.0, 0.0, 0.1, 200, 240, 0.83, 0.01,
+                                                np.eye(3) * 1e-4, 4.0)))
+    assert out.descent_keyframe is not None
+    n, e, yaw = out.descent_keyframe
+    assert (n, e, yaw) == pytest.approx((0.0, 0.0, 0.1))
+    m.add_keyframe(KeyframeInfo(m.next_keyframe_index(), 4.0, 0.0, 0.0, yaw, 0.0, 0.0, -4.0, 100.1, n, e,
+                                chained=True, landing=True))
+    assert m.teach.keyframes[0].index == 0 and [k.height_m for k in m.teach.keyframes] == sorted(
+        k.height_m for k in m.teach.keyframes)
+    m._height = 3.0
+    req = m.vision_request()
+    assert req is not None and m.teach.keyframes[req.keyframes[0]].landing
+    # the next strong fix at 3.9 m is not well below the landing keyframe at 4 m: no second one
+    out = m.step(inp(100.2, h=3.9, vision=Fix(100.2, kf5.index, -6.0, 0.0, 0.1, 200, 240, 0.83, 0.01,
+                                                np.eye(3) * 1e-4, 3.9)))
+    assert out.descent_keyframe is None
+    vertical = machine_in(S.DESCEND_MATCH)  # teach(): every keyframe straight above the spot
+    out = vertical.step(inp(100.1, h=4.0, vision=fix(100.1, kf=7, h=4.0)))
+    assert out.descent_keyframe is None

@@ -295,7 +295,7 @@ class App:
         frame, vs, h = s.frame, s.vs, s.h
         vision: Fix | NoFix | None = None
         vision_ne: tuple[float, float] | None = None
-        t_vis = 0.0
+        t_vis, vs_x, h_x = 0.0, vs, h
         try:
             if frame is not None and frame.image is not None and vs is not None:
                 vs_x, h_x = self._at_exposure(frame, vs, h)
@@ -314,6 +314,7 @@ class App:
         if state_before is not LandingState.IDLE:
             self._resume_start = False
         self.keeper.done_now, self._fault = False, None
+        self.keeper.add_landing_keyframe(out.descent_keyframe, frame, vs_x, h_x, vision)
         await self._carry_out(out)
         await self.handoffs.step(s.now)
         tr = out.transition

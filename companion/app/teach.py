@@ -20,9 +20,10 @@ from companion.geometry import vertical_height
 from companion.landing.height import GroundHeight
 from companion.landing.machine import ACTIVE, LandingMachine, LandingState
 from companion.ports import CompanionError
+from companion.teach.model import KeyframeInfo
 from companion.teach.session import TeachSession, load_summary
 from companion.teach.store import KeyframeStore, StoreError
-from companion.types import FlightMode, Frame, Range, Severity, VehicleState
+from companion.types import Fix, FlightMode, Frame, NoFix, Range, Severity, VehicleState
 from companion.vision.localizer import GroundFeatures, Localizer
 
 log = logging.getLogger("companion.app")
@@ -58,6 +59,25 @@ class TeachKeeper:
         self.done_now = False
         self.broken = False
         self._still_since: float | None = None
+
+    def add_landing_keyframe(self, where: tuple[float, float, float] | None, frame: Frame | None,
+                             vs: VehicleState | None, height_m: float | None, fix: Fix | NoFix | None) -> None:
+        """If the machine asked for it (`where`: anchor north, east, heading; teach.descent_keyframes),
+        describe this landing frame at its exposure's attitude, corrected as its fix found, and hand it to
+        the machine as a keyframe."""
+        if where is None or frame is None or vs is None or height_m is None or not isinstance(fix, Fix):
+            return
+        roll, pitch = vs.attitude.roll + fix.droll, vs.attitude.pitch + fix.dpitch
+        try:
+            gf = self.localizer.describe(frame.image, roll, pitch, height_m)
+        except ValueError as e:
+            log.debug("no landing keyframe: %s", e)
+            return
+        index = self.machine.next_keyframe_index()
+        self.features[index] = gf
+        self.machine.add_keyframe(KeyframeInfo(index, height_m, roll, pitch, where[2], vs.position.north,
+                                               vs.position.east, vs.position.down, frame.t, where[0], where[1],
+                                               chained=True, landing=True))
 
     # ---- restart and clearing -----------------------------------------------------------------------
     def resume(self) -> tuple[str | None, bool]:

@@ -8,6 +8,7 @@ TRANSITIONS maps (state, event) to the next state and the action the app must ca
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -244,6 +245,8 @@ class Outputs:
     transition: Transition | None = None
     messages: list[tuple[Severity, str]] = field(default_factory=list)
     info: dict[str, float | str | list[float] | None] = field(default_factory=dict)
+    #: keep this step's frame as a landing keyframe: its anchor (north, east) and heading (teach.descent_keyframes)
+    descent_keyframe: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -283,13 +286,23 @@ def keyframe_order(kfs: tuple[KeyframeInfo, ...], height_m: float, position: F64
     if not cands:
         return [below] + [j for j in (below - 1, below + 1) if 0 <= j < len(kfs)]
 
-    def score(j: int) -> float:
-        kf = kfs[j]
-        r = max(kf.height_m, 0.05)
-        d = math.hypot(float(position[0]) - kf.anchor_n, float(position[1]) - kf.anchor_e)
-        return _disk_overlap(h, r, d) / (math.pi * h * h) * math.exp(-0.75 * abs(math.log(r / h)))
+    def score(j: int) -> float:  # a landing keyframe only where the takeoff's own cover the spot half as well
+        return coverage_score(kfs[j], h, position) * (LANDING_KEYFRAME_WEIGHT if kfs[j].landing else 1.0)
 
     return sorted(cands, key=lambda j: (-score(j), abs(kfs[j].height_m - h)))[:n]
+
+
+#: a landing keyframe carries its anchoring fix's error: it is chosen only where it covers the spot twice as well
+LANDING_KEYFRAME_WEIGHT = 0.5
+
+
+def coverage_score(kf: KeyframeInfo, height_m: float, position: F64) -> float:
+    """How well `kf` sees the central view (a disk of radius = height) of a frame at `height_m` over
+    `position`: the covered share, times a mild penalty for the scale ratio (keyframe_order)."""
+    h = max(height_m, 0.05)
+    r = max(kf.height_m, 0.05)
+    d = math.hypot(float(position[0]) - kf.anchor_n, float(position[1]) - kf.anchor_e)
+    return _disk_overlap(h, r, d) / (math.pi * h * h) * math.exp(-0.75 * abs(math.log(r / h)))
 
 
 class LandingMachine:
@@ -474,9 +487,41 @@ class LandingMachine:
         floor = (0.005 + 0.004 * max(res.height_m, 0.0)) ** 2
         self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
         self.fresh_fix = self.last_gate.accepted
+        self._descent_keyframe(res, kf, visual, out)
         out.info["innovation_m"] = self.last_gate.innovation_m
         out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
         out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
+
+    def _descent_keyframe(self, res: Fix, parent: KeyframeInfo, visual: F64, out: Outputs) -> None:
+        """Ask the app to keep this frame as a landing keyframe (teach.descent_keyframes): descending, on a
+        strong accepted fix, at least descent_keyframe_min_m up, well below the last one, and where no
+        teach keyframe covers the spot. Its heading is the parent's plus the fix's measured turn."""
+        tc, t = self.cfg.teach, self.teach
+        if not tc.descent_keyframes or t is None or self.state is not S.DESCEND_MATCH or not self.fresh_fix:
+            return
+        h = res.height_m
+        if not tc.descent_keyframe_min_m <= h <= t.keyframes[-1].height_m or res.consensus < tc.descent_keyframe_consensus:
+            return
+        landing = [k.height_m for k in t.keyframes if k.landing]
+        if landing and h > tc.descent_keyframe_ratio * min(landing):
+            return
+        if max((coverage_score(k, h, visual) for k in t.keyframes if not k.landing), default=0.0) \
+                >= tc.descent_keyframe_coverage:
+            return
+        out.descent_keyframe = (float(visual[0]), float(visual[1]), wrap_pi(parent.yaw + res.dyaw))
+
+    def add_keyframe(self, info: KeyframeInfo) -> None:
+        """A landing keyframe the app has described: matched from the next frame on (the anchor stays first)."""
+        t = self.teach
+        if t is None:
+            return
+        first = t.keyframes[0].index
+        kfs = sorted((*t.keyframes, info), key=lambda k: (k.index != first, k.height_m))
+        self.teach = dataclasses.replace(t, keyframes=tuple(kfs))
+
+    def next_keyframe_index(self) -> int:
+        """An index no keyframe of the teach has."""
+        return 1 + max((k.index for k in self.teach.keyframes), default=-1) if self.teach else 0
 
     # ---- faults (any active state) -----------------------------------------------------------------
     def _faults(self, inp: Inputs) -> tuple[Event | None, str]:

@@ -25,6 +25,8 @@ class KeyframeInfo:
     anchor_n: float = 0.0
     anchor_e: float = 0.0
     chained: bool = False
+    #: taken during the landing (teach.descent_keyframes), anchored by its fix; never stored
+    landing: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -319,7 +319,7 @@ class Localizer:
                          detail=f"{inl}/{matches} inliers")
         return Fix(t=t, keyframe=keyframe_index, dx=float(fit.t[0]), dy=float(fit.t[1]),
                    dyaw=wrap_pi(fit.yaw), inliers=inl, matches=matches, consensus=consensus,
-                   rms_m=fit.rms_m, cov=fit.cov, height_m=float(height_m))
+                   rms_m=fit.rms_m, cov=fit.cov, height_m=float(height_m), droll=fit.droll, dpitch=fit.dpitch)
 
     def solve(self, live: LiveFeatures, frame: Frame, height_m: float, keyframe: GroundFeatures, keyframe_index: int,
               predicted: Sequence[float] | None = None) -> Fix | NoFix:
