@@ -67,6 +67,8 @@ class PositionController:
         c = self.cfg
         dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
         self.t_last = t
+        if velocity_ne is not None and c.lead_s > 0.0:  # where the vehicle will be when this command acts
+            error_ne = np.asarray(error_ne, dtype=float) - c.lead_s * np.asarray(velocity_ne, dtype=float)
         if velocity_ne is not None and c.disturbance_gain > 0.0:
             vel = np.asarray(velocity_ne, dtype=float)
             if self.expected_velocity is None:

@@ -433,6 +433,8 @@ class LandingMachine:
                                              self.cfg.safety.fix_timeout_s).value,
             "consensus": self.last_consensus, "keyframe": self.last_vision_kf,
         })
+        if self.state in ACTIVE and (stale := self._stale(inp)):
+            out.info["stale"] = stale  # the stream a hold setpoint waits for
         return out
 
     def _switch(self, event: Event, detail: str, now: float, out: Outputs) -> None:
