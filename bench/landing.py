@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.cli_sim import summarise
 from companion.sim.harness import Scenario
 from companion.sim.surfaces import shared_surfaces
-from companion.sim.trial import run_trial
+from companion.sim.trial import run_trial, summarise_trials
 
 WINDS = [(0.0, 0.0), (3.0, 5.0), (5.0, 8.0), (7.0, 12.0), (8.0, 15.0)]
 PATHS = ["straight", "diagonal", "curved"]
@@ -69,7 +68,7 @@ def main() -> int:
         print(f"{r['seed']:>5} {Path(r['surface']).name[:44]:<44} {r['path']:>8} {r['wind_m_s']:>2.0f}/{r['gust_m_s']:<3.0f}"
               f" {e if e is not None else 'n/a':>8} {r['baseline_error_m']:>7} {'y' if r['success'] else 'n'}"
               + ("" if r["success"] else f"  {'>'.join(s[:4] for s in r['states'])}"))
-    s = summarise(results)
+    s = summarise_trials(results)
     errs = [r["landing_error_m"] for r in results if r["landing_error_m"] is not None]
     s["median_error_m"] = round(float(np.median(errs)), 4) if errs else None
     s["p95_error_m"] = round(float(np.percentile(errs, 95)), 4) if errs else None

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from companion.argtypes import finite_float
-from companion.cli import build_parser, main
+from companion.cli import COMMANDS, build_parser, main
 
 
 def _float_options() -> list[tuple[str, str, list[str]]]:
@@ -98,3 +98,25 @@ def test_run_with_a_bad_calibration_is_one_clear_line(tmp_path: Path, calibratio
     assert r.returncode == 1
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "camera.calibration" in r.stderr and str(cal) in r.stderr and why in r.stderr
+
+
+def test_every_command_lives_in_the_cli_package() -> None:
+    assert COMMANDS, "no subcommands listed"
+    for name, (module, _) in COMMANDS.items():
+        assert module.startswith("companion.cli."), f"{name}: {module} is outside companion/cli/"
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_subcommand_help_runs(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: companion {command}"), out[:200]
+
+
+def test_python_m_companion_cli_help_runs() -> None:
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "--help"], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    assert "usage: companion" in r.stdout

@@ -478,7 +478,7 @@ def test_field_harness_renders_with_the_true_lens_and_the_app_keeps_the_calibrat
 def test_cli_defaults_to_the_field_and_names_unknown_effects() -> None:
     import argparse
 
-    from companion.cli_sim import _scenario, add_arguments
+    from companion.cli.sim import _scenario, add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from mqtt_broker import MOSQUITTO, Broker
 
-from companion.cli_replay import replay
 from companion.config import MqttConfig
 from companion.io.mqtt import GroundLink
+from companion.report.replay import replay
 from companion.sim.harness import Fault, Scenario
 from companion.sim.trial import run_trial
 

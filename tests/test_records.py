@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from companion.cli import main
-from companion.cli_replay import replay
+from companion.report.replay import replay
 
 
 def test_report_redraws_from_records(tmp_path: Path) -> None:

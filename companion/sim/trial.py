@@ -9,6 +9,7 @@ import json
 import math
 import os
 import signal
+import statistics
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import asdict, replace
@@ -188,6 +189,23 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         from companion.report.landing_report import write_report
         write_report(out_dir / "landing.png", records, res, h.world)
     return res
+
+
+def summarise_trials(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean, spread and worst landing error, success rate and the plain-RTL mean over a set of trials."""
+    errs = [r["landing_error_m"] for r in results if r["landing_error_m"] is not None]
+    base = [r["baseline_error_m"] for r in results if r["baseline_error_m"] is not None]
+    nan = math.nan
+    return {
+        "trials": len(results),
+        "mean_error_m": round(statistics.fmean(errs), 4) if errs else nan,
+        "std_error_m": round(statistics.pstdev(errs), 4) if len(errs) > 1 else 0.0 if errs else nan,
+        "max_error_m": round(max(errs), 4) if errs else nan,
+        "success_rate": round(sum(r["success"] for r in results) / max(1, len(results)), 4),
+        "baseline_mean_error_m": round(statistics.fmean(base), 4) if base else nan,
+        "landed": len(errs),
+        "fallbacks": sum("FALLBACK" in r["states"] for r in results),
+    }
 
 
 def _median(xs: list[float]) -> float | None:

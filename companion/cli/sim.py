@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -16,6 +15,7 @@ from companion.config import ConfigError, load_config
 from companion.landing.machine import LandingState
 from companion.sim.field import EFFECTS, PROFILES
 from companion.sim.harness import HARNESS_FAULTS, SCENE_EFFECTS, SCENE_FAULTS, TRIAL_FAULTS, Fault, Scenario
+from companion.sim.trial import run_trial, summarise_trials
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,27 +94,10 @@ def parse_fault(text: str) -> Fault:
 
 def _one(sc: Scenario, config: str | None, out: str, realtime: bool, report: bool,
          handle_signals: bool = False, mode: str | None = None) -> dict[str, Any]:
-    from companion.sim.trial import run_trial
     cfg = load_config(config)
     if mode is not None:
         cfg = cfg.model_copy(update={"landing": cfg.landing.model_copy(update={"mode": mode})})
     return run_trial(sc, cfg, Path(out), realtime=realtime, report=report, handle_signals=handle_signals)
-
-
-def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
-    errs = [r["landing_error_m"] for r in results if r["landing_error_m"] is not None]
-    base = [r["baseline_error_m"] for r in results if r["baseline_error_m"] is not None]
-    nan = math.nan
-    return {
-        "trials": len(results),
-        "mean_error_m": round(statistics.fmean(errs), 4) if errs else nan,
-        "std_error_m": round(statistics.pstdev(errs), 4) if len(errs) > 1 else 0.0 if errs else nan,
-        "max_error_m": round(max(errs), 4) if errs else nan,
-        "success_rate": round(sum(r["success"] for r in results) / max(1, len(results)), 4),
-        "baseline_mean_error_m": round(statistics.fmean(base), 4) if base else nan,
-        "landed": len(errs),
-        "fallbacks": sum("FALLBACK" in r["states"] for r in results),
-    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -162,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r['seed']:>5} {r['path']:>9} {r['wind_m_s']:>4.0f}/{r['gust_m_s']:<4.0f} "
               f"{r['landing_error_m'] if r['landing_error_m'] is not None else 'n/a':>8} "
               f"{r['baseline_error_m']:>7} {'y' if r['success'] else 'n'}   {'>'.join(s[:4] for s in r['states'])}")
-    s = summarise(results)
+    s = summarise_trials(results)
     print(f"mean {s['mean_error_m']} m, std {s['std_error_m']} m, max {s['max_error_m']} m, success "
           f"{100 * s['success_rate']:.0f} %, plain RTL mean {s['baseline_mean_error_m']} m")
     (out / "summary.json").write_text(json.dumps({"summary": s, "trials": results}, indent=2))
