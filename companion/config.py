@@ -16,14 +16,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from companion.ports import CompanionError
+from companion.errors import ConfigError
 from companion.redact import redact_value
 
 SCHEMA_VERSION = 1
-
-
-class ConfigError(CompanionError):
-    """The configuration file is unreadable or invalid; the message names each bad key."""
 
 
 def P(default: Any, desc: str, unit: str = "", ge: float | None = None, le: float | None = None,

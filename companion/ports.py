@@ -10,19 +10,8 @@ import asyncio
 from collections.abc import AsyncIterator
 from typing import Protocol, runtime_checkable
 
+from companion.errors import CompanionError, SensorError, VehicleError  # noqa: F401 (re-exported)
 from companion.types import FlightMode, Frame, LandingTarget, Range, Severity, VehicleState
-
-
-class CompanionError(Exception):
-    """Base of the project's own errors."""
-
-
-class VehicleError(CompanionError):
-    """The autopilot refused, timed out, or the link is down."""
-
-
-class SensorError(CompanionError):
-    """A sensor is missing, silent or delivers garbage."""
 
 
 @runtime_checkable

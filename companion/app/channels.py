@@ -14,8 +14,8 @@ import logging
 from collections.abc import Awaitable, Callable
 from typing import Any, Protocol
 
+from companion.errors import CompanionError
 from companion.landing.machine import Command
-from companion.ports import CompanionError
 from companion.types import Severity
 
 log = logging.getLogger("companion.app")

@@ -11,7 +11,8 @@ from collections.abc import Callable
 from typing import Any
 
 from companion.config import Config
-from companion.ports import CompanionError, Vehicle
+from companion.errors import CompanionError
+from companion.ports import Vehicle
 from companion.types import Severity
 
 log = logging.getLogger("companion.app")

@@ -14,8 +14,9 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 from companion.config import Config
+from companion.errors import CompanionError
 from companion.landing.handoff import Do, HandOff
-from companion.ports import CompanionError, Vehicle
+from companion.ports import Vehicle
 from companion.types import FlightMode, Severity
 
 log = logging.getLogger("companion.app")

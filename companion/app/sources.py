@@ -9,7 +9,8 @@ import logging
 import time
 from collections.abc import Callable, Iterator
 
-from companion.ports import Camera, CompanionError, FrameSlot, Rangefinder
+from companion.errors import CompanionError
+from companion.ports import Camera, FrameSlot, Rangefinder
 from companion.types import Frame, Range
 
 log = logging.getLogger("companion.app")

@@ -16,10 +16,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from companion.config import Config
+from companion.errors import CompanionError
 from companion.geometry import vertical_height
 from companion.landing.height import GroundHeight
 from companion.landing.machine import ACTIVE, LandingMachine, LandingState
-from companion.ports import CompanionError
 from companion.teach.session import TeachSession, load_summary
 from companion.teach.store import KeyframeStore, StoreError
 from companion.types import FlightMode, Frame, Range, Severity, VehicleState

@@ -16,7 +16,7 @@ import sys
 from typing import Any
 
 from companion.config import Config, ConfigError, load_config
-from companion.ports import CompanionError
+from companion.errors import CompanionError
 from companion.types import Severity
 
 EXIT_OK, EXIT_ERRORS, EXIT_NOT_CHECKED = 0, 1, 2

@@ -19,6 +19,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from companion.errors import CompanionError
 from companion.experiments import EXPERIMENTS, EXTRA
 from companion.experiments.runner import (
     Report,
@@ -28,7 +29,6 @@ from companion.experiments.runner import (
     save_results,
     write_report,
 )
-from companion.ports import CompanionError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 
 from companion.argtypes import finite_float
-from companion.ports import CompanionError
+from companion.errors import CompanionError
 from companion.sim.render import Renderer, SensorEffects
 from companion.sim.world import World
 

@@ -23,7 +23,8 @@ from typing import Any
 
 from companion.app import App, NewestFrame
 from companion.config import Config, ConfigError, load_config
-from companion.ports import CompanionError, Rangefinder
+from companion.errors import CompanionError
+from companion.ports import Rangefinder
 from companion.redact import redact_logging, redact_text, secret_values
 from companion.vision.camera import CalibrationError, CameraModel, load_camera
 

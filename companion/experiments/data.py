@@ -12,16 +12,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.ports import CompanionError
+from companion.errors import DataMissing
 from companion.sim.harness import Scenario, takeoff_path
 from companion.sim.world import ASSETS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
-
-
-class DataMissing(CompanionError):
-    """A texture folder or file the experiment needs is not there."""
 
 
 @dataclass(frozen=True)

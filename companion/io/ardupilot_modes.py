@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from companion.errors import UnsupportedModeError
 from companion.types import FlightMode
 
 #: MAV_AUTOPILOT values
@@ -128,10 +129,6 @@ _MODE_TO_PX4: dict[FlightMode, tuple[int, int]] = {
     FlightMode.LAND: (PX4_MAIN_AUTO, PX4_AUTO_LAND),
     FlightMode.TAKEOFF: (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
 }
-
-
-class UnsupportedModeError(ValueError):
-    """The autopilot has no mode for this FlightMode."""
 
 
 def copter_mode(custom_mode: int) -> FlightMode:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 
+from companion.errors import UnknownParameter
+
 #: metre-generation name -> (centimetre-generation name, centimetre value per metre value)
 RENAMED: dict[str, tuple[str, float]] = {
     "RTL_ALT_M": ("RTL_ALT", 100.0),
@@ -25,10 +27,6 @@ RENAMED: dict[str, tuple[str, float]] = {
 }
 #: centimetre-generation name -> metre-generation name
 OLD_TO_NEW: dict[str, str] = {old: new for new, (old, _) in RENAMED.items()}
-
-
-class UnknownParameter(ValueError):
-    """The autopilot has no parameter of this name in either generation."""
 
 
 def canonical(name: str, value: float) -> tuple[str, float]:

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import CameraConfig
-from companion.ports import SensorError
+from companion.errors import SensorError
 from companion.redact import redact_urls
 from companion.types import Frame
 

@@ -52,9 +52,9 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 
 from companion.config import VehicleConfig
+from companion.errors import VehicleError
 from companion.geometry import r_world_body
 from companion.io import ardupilot_modes as modes
-from companion.ports import VehicleError
 from companion.types import Attitude, FlightMode, LandingTarget, Ned, Range, Severity, VehicleState
 
 log = logging.getLogger(__name__)

@@ -65,7 +65,7 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from companion.config import MqttConfig
-from companion.ports import CompanionError
+from companion.errors import CommandRejected, GroundLinkError
 
 _LOG = logging.getLogger(__name__)
 
@@ -108,22 +108,6 @@ async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: flo
     for t in tasks:  # retrieve the errors of the ended ones (no "exception was never retrieved")
         if t.done() and not t.cancelled():
             t.exception()
-
-
-class GroundLinkError(CompanionError):
-    """The ground link is misconfigured, or not connected in time."""
-
-
-class CommandRejected(GroundLinkError):
-    """A command from the ground was refused; the message says why, `kind` is the reason's class.
-
-    Kinds: ``retained``, ``size``, ``malformed`` (not a UTF-8 JSON object), ``unsigned``,
-    ``signature``, ``invalid`` (not one of the command shapes), ``stale`` (outside the replay window),
-    ``replay`` (a nonce seen before), ``unsaved`` (its nonce could not be recorded)."""
-
-    def __init__(self, message: str, kind: str = "invalid") -> None:
-        super().__init__(message)
-        self.kind = kind
 
 
 # ---------------------------------------------------------------- commands

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from companion.config import Config
+from companion.errors import VehicleError
 from companion.io.ardupilot_params import RENAMED
 from companion.landing.machine import LANDING_START_BAND_M
-from companion.ports import VehicleError
 from companion.types import Severity
 
 #: the landing machine takes over at heights up to control.landing_start_height_m plus this (its takeover

@@ -46,7 +46,7 @@ import serial
 import serial_asyncio
 
 from companion.config import RangefinderConfig
-from companion.ports import SensorError
+from companion.errors import SensorError
 from companion.types import Range
 
 _LOG = logging.getLogger(__name__)

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from companion.errors import SensorError
 from companion.geometry import r_world_body
-from companion.ports import FrameSlot, SensorError
+from companion.ports import FrameSlot
 from companion.sim.field import PROFILES, FieldProfile, LensCamera, StreamClock, effect_rng, euler_zyx
 from companion.sim.render import Renderer, SensorEffects
 from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams

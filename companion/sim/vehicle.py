@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.errors import VehicleError
 from companion.geometry import r_world_body, wrap_pi
-from companion.ports import VehicleError
 from companion.sim.field import Estimator, FieldProfile, GaussMarkov, StreamClock, effect_rng
 from companion.sim.wind import FieldWind, GpsDrift, Wind
 from companion.types import Attitude, FlightMode, LandingTarget, Ned, Severity, VehicleState

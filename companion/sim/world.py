@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.ports import CompanionError
+from companion.errors import WorldError
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -51,10 +51,6 @@ DEFAULT_SITE_GSD = 0.0171 * 2.0  # the 4000 px frame at 1.71 cm/px, shipped at 2
 DEFAULT_SURFACE = "textures/grass_lawn_gazebo-cloverleaf.jpg"
 DEFAULT_SURFACE_GSD = 0.0025
 SKY_GREY = 232  #: grey level of rays that never meet the ground (bright, nearly saturated sky)
-
-
-class WorldError(CompanionError):
-    """A world description or texture is missing or invalid; the message names what is wrong."""
 
 
 # ------------------------------------------------------------------------------------------ mip atlas

@@ -28,16 +28,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.ports import CompanionError
+from companion.errors import StoreError
 from companion.teach.model import KeyframeInfo
 
 STORE_SCHEMA = 2  # 2: meta covered by meta_checksum
 _META_CHECKSUM = "meta_checksum"
 _INFO_FIELDS = ("index", "height_m", "roll", "pitch", "yaw", "north", "east", "down", "t")
-
-
-class StoreError(CompanionError):
-    """The keyframe store is missing, corrupt, from another camera, or from a newer version."""
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.ports import CompanionError
+from companion.errors import CalibrationError
 
 F64 = NDArray[np.float64]
 BoolA = NDArray[np.bool_]
@@ -35,10 +35,6 @@ BoolA = NDArray[np.bool_]
 #: Where named calibrations are looked up, in order (repo checkout first, then the package copy).
 _PACKAGE_CAMERAS = Path(__file__).resolve().parent.parent / "assets" / "cameras"
 _REPO_CAMERAS = Path(__file__).resolve().parent.parent.parent / "config" / "cameras"
-
-
-class CalibrationError(CompanionError):
-    """A calibration file is missing, unreadable or invalid; the message names the field."""
 
 
 @runtime_checkable
