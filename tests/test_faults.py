@@ -28,6 +28,7 @@ from companion.app.recorder import FlightRecorder, open_file
 from companion.config import Config, RecordConfig
 from companion.experiments import safety
 from companion.experiments.runner import run_spec
+from companion.ground_commands import AbortCommand, ClearTeachCommand, StartCommand
 from companion.landing.handoff import Do, HandOff
 from companion.landing.machine import Command
 from companion.types import Attitude, FlightMode, Frame, Ned, VehicleState
@@ -203,6 +204,45 @@ def test_abort_goes_ahead_of_a_full_queue_of_starts() -> None:
     assert intake.dropped == 46
     assert intake.next() is Command.ABORT
     assert intake.next() is Command.START
+
+
+class _Link:
+    """A ground link that yields the given commands, then ends."""
+
+    def __init__(self, *items: object) -> None:
+        self.items = items
+
+    def publish_status(self, status: dict[str, object]) -> None:
+        return None
+
+    def publish_event(self, event: dict[str, object]) -> None:
+        return None
+
+    async def commands(self) -> AsyncIterator[Any]:
+        for c in self.items:
+            yield c
+
+    async def run(self) -> None:
+        return None
+
+
+async def test_typed_ground_commands_reach_the_intake_by_their_type() -> None:
+    intake = CommandIntake(asyncio.Queue(maxsize=4))
+    cleared: list[bool] = []
+    link = _Link(StartCommand(cmd="start"), ClearTeachCommand(cmd="clear-teach", confirm=True),
+                 AbortCommand(cmd="abort", reason="people on the pad"))
+    await intake.read(link, lambda: cleared.append(True))
+    assert cleared == [True]
+    assert intake.next() is Command.ABORT
+    assert intake.next() is Command.START
+    assert intake.next() is None
+
+
+async def test_an_untyped_ground_command_is_an_error_not_ignored() -> None:
+    intake = CommandIntake()
+    with pytest.raises(TypeError, match="not a GroundCommand"):
+        await intake.read(_Link({"cmd": "abort"}), lambda: None)
+    assert not intake.abort_pending
 
 
 # ---------------------------------------------------------------- cells of the matrix, through the whole app

@@ -11,10 +11,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Protocol
 
 from companion.errors import CompanionError
+from companion.ground_commands import AbortCommand, ClearTeachCommand, GroundCommand, StartCommand
 from companion.landing.machine import Command
 from companion.types import Severity
 
@@ -33,7 +34,7 @@ class GroundLinkLike(Protocol):
 
     def publish_event(self, event: dict[str, Any]) -> None: ...
 
-    def commands(self) -> Any: ...
+    def commands(self) -> AsyncIterator[GroundCommand]: ...
 
     async def run(self) -> None: ...
 
@@ -116,10 +117,11 @@ class CommandIntake:
     async def read(self, link: GroundLinkLike, clear_teach: Callable[[], None]) -> None:
         """Take the ground link's typed commands for ever."""
         async for c in link.commands():
-            name = getattr(c, "cmd", "")
-            if name == "start":
+            if isinstance(c, StartCommand):
                 self.offer(Command.START)
-            elif name == "abort":
+            elif isinstance(c, AbortCommand):
                 self.offer(Command.ABORT)
-            elif name == "clear-teach":
+            elif isinstance(c, ClearTeachCommand):
                 clear_teach()
+            else:  # the link's parser admits only these three: anything else is a bug in the link
+                raise TypeError(f"ground link yielded {type(c).__name__}, not a GroundCommand")

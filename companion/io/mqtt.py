@@ -55,17 +55,24 @@ import sys
 import time
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import aiomqtt
 import numpy as np
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from paho.mqtt.subscribeoptions import SubscribeOptions
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import ValidationError
 
 from companion.config import MqttConfig
 from companion.errors import CommandRejected, GroundLinkError
+from companion.ground_commands import (  # noqa: F401 (re-exported: the ground link's vocabulary)
+    GROUND_COMMAND,
+    AbortCommand,
+    ClearTeachCommand,
+    GroundCommand,
+    StartCommand,
+)
 
 _LOG = logging.getLogger(__name__)
 
@@ -87,10 +94,7 @@ OFFLINE_PUBLISH_TIMEOUT_S = 1.0
 """Time allowed, at shutdown, for the final offline status."""
 NONCE_FILE_VERSION = 1
 _VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
-_NONCE_PATTERN = r"^[A-Za-z0-9_-]{16,64}$"
 _SIG = re.compile(r"^[0-9a-f]{64}$")
-_TS_MAX = 2**40  # year 36812: far beyond any clock, small enough for every JSON number type
 
 
 async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: float = 0.3) -> None:
@@ -111,39 +115,6 @@ async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: flo
 
 
 # ---------------------------------------------------------------- commands
-
-class _Cmd(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    id: str | None = Field(None, pattern=_ID_PATTERN, description="request id chosen by the ground")
-    ts: int | None = Field(None, ge=0, le=_TS_MAX, description="Unix time of signing, s (signed commands)")
-    nonce: str | None = Field(None, pattern=_NONCE_PATTERN, description="random, never reused (signed commands)")
-
-
-class StartCommand(_Cmd):
-    """Begin the precision landing now (acted on only in RTL near home: the app decides)."""
-
-    cmd: Literal["start"]
-
-
-class AbortCommand(_Cmd):
-    """Stop the precision landing and hand the vehicle to the autopilot's fallback."""
-
-    cmd: Literal["abort"]
-    reason: str | None = Field(None, max_length=200)
-
-
-class ClearTeachCommand(_Cmd):
-    """Delete the recorded keyframes; destructive, so it must say confirm: true."""
-
-    cmd: Literal["clear-teach"]
-    confirm: Literal[True]
-
-
-AnyCommand = StartCommand | AbortCommand | ClearTeachCommand
-Command = Annotated[AnyCommand, Field(discriminator="cmd")]
-_COMMAND: TypeAdapter[AnyCommand] = TypeAdapter(Command)
-
 
 def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -194,7 +165,7 @@ def _decode(payload: object, max_bytes: int) -> dict[str, Any]:
 
 
 def parse_command(payload: object, *, max_bytes: int, key: bytes | None = None, allow_unsigned: bool = False,
-                  max_age_s: float = 30.0, now: float | None = None, retained: bool = False) -> AnyCommand:
+                  max_age_s: float = 30.0, now: float | None = None, retained: bool = False) -> GroundCommand:
     """Validate and verify one command message; raise CommandRejected naming what is wrong.
 
     With `key`, the command must carry ``ts``, ``nonce`` and a correct ``sig`` and ``ts`` must lie
@@ -218,7 +189,7 @@ def parse_command(payload: object, *, max_bytes: int, key: bytes | None = None, 
                               "mqtt.allow_unsigned_commands is false", "unsigned")
     data.pop("sig", None)
     try:
-        command = _COMMAND.validate_python(data)
+        command = GROUND_COMMAND.validate_python(data)
     except ValidationError as e:
         problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'cmd'}: {err['msg']}"
                              for err in e.errors()[:3])
@@ -245,7 +216,7 @@ def sign_command(command: Mapping[str, Any], key: bytes, *, ts: int | None = Non
     doc.setdefault("ts", int(time.time()) if ts is None else ts)
     doc.setdefault("nonce", secrets.token_hex(16) if nonce is None else nonce)
     try:
-        _COMMAND.validate_python(doc)
+        GROUND_COMMAND.validate_python(doc)
     except ValidationError as e:
         problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'cmd'}: {err['msg']}"
                              for err in e.errors()[:3])
@@ -569,8 +540,8 @@ class GroundLink:
         self._wakeup = asyncio.Event()
         self._connected = asyncio.Event()
         self._abort: AbortCommand | None = None
-        self._queue: collections.deque[AnyCommand] = collections.deque()
-        self._held: list[AnyCommand] = []  # accepted, released once their nonces are on disk
+        self._queue: collections.deque[GroundCommand] = collections.deque()
+        self._held: list[GroundCommand] = []  # accepted, released once their nonces are on disk
         self._aborts = 0  # counts accepted aborts: a held batch older than the newest abort is dropped
         self._command_ready = asyncio.Event()
         self._save_wanted = asyncio.Event()
@@ -628,11 +599,11 @@ class GroundLink:
         return len(self._events)
 
     # ---- commands ----
-    async def commands(self) -> AsyncIterator[AnyCommand]:
+    async def commands(self) -> AsyncIterator[GroundCommand]:
         """Accepted commands from the ground: a pending abort first, then the others in arrival order."""
         while True:
             if self._abort is not None:
-                command: AnyCommand = self._abort
+                command: GroundCommand = self._abort
                 self._abort = None
                 yield command
             elif self._queue:
@@ -651,7 +622,7 @@ class GroundLink:
             self.stats.commands_dropped += n
             self._limited.warning("cmd-drop-" + why, "MQTT: %d accepted command(s) dropped: %s", n, why)
 
-    def _enqueue(self, command: AnyCommand) -> None:
+    def _enqueue(self, command: GroundCommand) -> None:
         if len(self._queue) >= COMMAND_QUEUE_SIZE:
             self._queue.popleft()
             self._drop(1, f"command queue full ({COMMAND_QUEUE_SIZE}), oldest dropped")

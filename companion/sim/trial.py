@@ -19,6 +19,7 @@ from typing import IO, Any, cast
 from companion.app import App
 from companion.app.recorder import open_file
 from companion.config import Config
+from companion.ground_commands import AbortCommand, GroundCommand, StartCommand
 from companion.landing.machine import Command
 from companion.sim.harness import RealtimeSim, Scenario, SimHarness, baseline_error
 from companion.vision.camera import calibration_hash
@@ -263,11 +264,11 @@ class FloodLink:
     in the middle: the abort must still be acted on."""
 
     def __init__(self) -> None:
-        self._q: asyncio.Queue[Any] = asyncio.Queue()
+        self._q: asyncio.Queue[GroundCommand] = asyncio.Queue()
 
     def flood(self) -> None:
         for i in range(1000):
-            self._q.put_nowait(_Cmd("abort" if i == 500 else "start"))
+            self._q.put_nowait(AbortCommand(cmd="abort") if i == 500 else StartCommand(cmd="start"))
 
     def publish_status(self, status: dict[str, Any]) -> None:
         return None
@@ -275,14 +276,9 @@ class FloodLink:
     def publish_event(self, event: dict[str, Any]) -> None:
         return None
 
-    async def commands(self) -> AsyncIterator[Any]:
+    async def commands(self) -> AsyncIterator[GroundCommand]:
         while True:
             yield await self._q.get()
 
     async def run(self) -> None:
         await asyncio.Event().wait()
-
-
-class _Cmd:
-    def __init__(self, cmd: str) -> None:
-        self.cmd = cmd
