@@ -1,59 +1,21 @@
-"""Ground link over MQTT v5 (aiomqtt): status, events and signed commands. It never delays flight.
-
-Topics, for ``v = MqttConfig.vehicle_id``:
-
-- ``companion/<v>/status`` — retained JSON, the newest status handed to `publish_status`, sent at most
-  ``status_rate_hz`` (newer status replaces an unsent one). Every status carries ``"online": true``.
-  The MQTT last will is a retained ``{"vehicle": v, "online": false}`` on this same topic, so one
-  retained topic tells the ground both what the companion last said and whether it is still there;
-  a clean shutdown (cancelling `run`) publishes the same offline status before disconnecting.
-- ``companion/<v>/event`` — JSON, QoS 1, one per `publish_event` (state transitions, latched
-  faults). Events wait in a bounded queue (``queue_size``); when it is full the oldest is dropped.
-- ``companion/<v>/cmd`` — JSON commands from the ground: ``{"cmd": "start"}``,
-  ``{"cmd": "abort", "reason": "..."}``, ``{"cmd": "clear-teach", "confirm": true}``, each with an
-  optional request ``"id"``, and signed: ``"ts"`` (Unix seconds), ``"nonce"`` and ``"sig"``, the
-  HMAC-SHA256 of the canonical payload (`canonical_payload`) under the key in
-  ``command_key_file``. A command that is oversized, not UTF-8 JSON, not exactly one of these shapes,
-  retained, badly signed, outside the replay window (``command_max_age_s``) or a reuse of a nonce is
-  refused, counted (`LinkStats.rejected`) and logged (rate-limited per reason: the first at once, then
-  a count at most every 10 s). Seen nonces survive a restart (``nonce_file``).
-
-The broker connection must be authenticated (user name and password, or a TLS client certificate)
-unless ``allow_anonymous`` says otherwise; the broker is told not to send packets above
-``max_command_bytes`` plus the topic and headers (MQTT v5 Maximum Packet Size), so an oversized
-command is never buffered. An accepted ``abort`` is never dropped and comes out of `commands()`
-before any queued command, which it supersedes.
-
-`publish_status` and `publish_event` are plain, non-blocking calls for the event-loop thread: they
-serialise and enqueue, nothing else, and never raise. `run()` is the only task: it connects,
-reconnects with jittered exponential backoff (``reconnect_min_s`` doubling up to ``reconnect_max_s``)
-and drains the queue; broker trouble is logged, never raised. Validated commands come out of
-`commands()`. ``python -m companion.io.mqtt sign --key FILE '{"cmd": "abort"}'`` signs a command.
-"""
+"""`GroundLink`: status, events and verified commands between the companion and the ground over one
+MQTT v5 connection (aiomqtt), reconnecting on its own and never delaying flight. The package's
+docstring (companion.io.mqtt) describes the topics and the rules."""
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import collections
 import contextlib
 import dataclasses
 import enum
-import hashlib
-import hmac
-import ipaddress
 import json
 import logging
 import math
-import os
 import random
-import re
-import secrets
 import ssl
-import stat
-import sys
 import time
-from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -62,39 +24,33 @@ import numpy as np
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from paho.mqtt.subscribeoptions import SubscribeOptions
-from pydantic import ValidationError
 
 from companion.config import MqttConfig
 from companion.errors import CommandRejected, GroundLinkError
-from companion.ground_commands import (  # noqa: F401 (re-exported: the ground link's vocabulary)
-    GROUND_COMMAND,
-    AbortCommand,
-    ClearTeachCommand,
-    GroundCommand,
-    StartCommand,
+from companion.ground_commands import AbortCommand, GroundCommand
+from companion.io.mqtt.broker import (
+    PACKET_OVERHEAD_BYTES,
+    VEHICLE_ID,
+    Topics,
+    backoff_delays,
+    broker_password,
+    check_authentication,
+    is_loopback,
+    tls_context,
 )
+from companion.io.mqtt.commands import load_command_key, parse_command
+from companion.io.mqtt.nonces import NonceStore
 
-_LOG = logging.getLogger(__name__)
+_LOG = logging.getLogger("companion.io.mqtt")
 
 COMMAND_QUEUE_SIZE = 16
 """Accepted commands other than abort buffered for `commands()`; beyond that the oldest is dropped."""
 RECENT_COMMAND_IDS = 64
 """Unsigned mode only: command ids remembered to drop QoS 1 redeliveries of the same command."""
-MAX_SEEN_NONCES = 4096
-"""Nonces remembered at most; beyond that the oldest are forgotten and the replay floor rises to them."""
-PACKET_OVERHEAD_BYTES = 512
-"""Allowance above payload + topic for the MQTT fixed header, packet id and v5 properties."""
-KEY_MIN_BYTES = 32
-"""Shortest command key accepted (``head -c 32 /dev/urandom`` makes one)."""
-KEY_MAX_BYTES = 4096
-"""Longest command key file read (a bigger file is the wrong file)."""
 REJECT_LOG_INTERVAL_S = 10.0
 """Rejected commands and dropped messages are logged at most this often (with a count)."""
 OFFLINE_PUBLISH_TIMEOUT_S = 1.0
 """Time allowed, at shutdown, for the final offline status."""
-NONCE_FILE_VERSION = 1
-_VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-_SIG = re.compile(r"^[0-9a-f]{64}$")
 
 
 async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: float = 0.3) -> None:
@@ -112,270 +68,6 @@ async def _stop(tasks: list[asyncio.Task[None]], attempts: int = 10, wait_s: flo
     for t in tasks:  # retrieve the errors of the ended ones (no "exception was never retrieved")
         if t.done() and not t.cancelled():
             t.exception()
-
-
-# ---------------------------------------------------------------- commands
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in pairs:
-        if k in out:
-            raise CommandRejected(f"duplicate key {k[:40]!r}", "malformed")
-        out[k] = v
-    return out
-
-
-def _no_constant(name: str) -> Any:
-    raise CommandRejected(f"{name} is not JSON", "malformed")
-
-
-def canonical_payload(doc: Mapping[str, Any]) -> bytes:
-    """The bytes a command's signature covers: the object without ``sig``, as JSON with sorted keys,
-    no spaces, non-ASCII characters as themselves, UTF-8. Raises CommandRejected when the object has
-    no such form (a lone surrogate, a non-finite number, something that is not JSON)."""
-    body = {k: v for k, v in doc.items() if k != "sig"}
-    try:
-        text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-        return text.encode("utf-8")
-    except (TypeError, ValueError, RecursionError) as e:  # UnicodeEncodeError is a ValueError
-        raise CommandRejected(f"command has no canonical form: {type(e).__name__}", "malformed") from None
-
-
-def command_signature(doc: Mapping[str, Any], key: bytes) -> str:
-    """HMAC-SHA256 of `canonical_payload(doc)` under `key`, as 64 lowercase hex digits."""
-    return hmac.new(key, canonical_payload(doc), hashlib.sha256).hexdigest()
-
-
-def _decode(payload: object, max_bytes: int) -> dict[str, Any]:
-    if not isinstance(payload, bytes | bytearray):
-        raise CommandRejected(f"payload is {type(payload).__name__}, not bytes", "malformed")
-    if len(payload) > max_bytes:
-        raise CommandRejected(f"payload of {len(payload)} bytes exceeds {max_bytes}", "size")
-    try:
-        text = bytes(payload).decode("utf-8")
-    except UnicodeDecodeError:
-        raise CommandRejected("payload is not UTF-8", "malformed") from None
-    try:
-        data = json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_no_constant)
-    except (ValueError, RecursionError):  # JSONDecodeError, and int() of a huge number
-        raise CommandRejected("payload is not JSON", "malformed") from None
-    if not isinstance(data, dict):
-        raise CommandRejected("payload is not a JSON object", "malformed")
-    return data
-
-
-def parse_command(payload: object, *, max_bytes: int, key: bytes | None = None, allow_unsigned: bool = False,
-                  max_age_s: float = 30.0, now: float | None = None, retained: bool = False) -> GroundCommand:
-    """Validate and verify one command message; raise CommandRejected naming what is wrong.
-
-    With `key`, the command must carry ``ts``, ``nonce`` and a correct ``sig`` and ``ts`` must lie
-    within `max_age_s` of `now` (Unix s; default the clock). Without a key, commands are refused
-    unless `allow_unsigned` (then ``sig`` is ignored, and ``ts``, when given, is still checked).
-    Whether the nonce was seen before is the caller's check (`NonceStore`): this function is pure."""
-    if retained:
-        raise CommandRejected("retained command (stale; commands must be sent live, retain=false)", "retained")
-    data = _decode(payload, max_bytes)
-    if key is not None:
-        sig = data.get("sig")
-        if sig is None:
-            raise CommandRejected("unsigned command (no sig); every command must be signed", "unsigned")
-        if not isinstance(sig, str) or not _SIG.match(sig):
-            raise CommandRejected("sig is not 64 lowercase hex digits", "signature")
-        if not hmac.compare_digest(command_signature(data, key), sig):
-            raise CommandRejected("bad signature (another key, or the command was changed after signing)",
-                                  "signature")
-    elif not allow_unsigned:
-        raise CommandRejected("commands refused: no command key configured (mqtt.command_key_file) and "
-                              "mqtt.allow_unsigned_commands is false", "unsigned")
-    data.pop("sig", None)
-    try:
-        command = GROUND_COMMAND.validate_python(data)
-    except ValidationError as e:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'cmd'}: {err['msg']}"
-                             for err in e.errors()[:3])
-        raise CommandRejected(f"invalid command: {problems}", "invalid") from None
-    if key is not None and (command.ts is None or command.nonce is None):
-        raise CommandRejected("a signed command needs ts and nonce", "invalid")
-    if command.ts is not None:
-        age = (time.time() if now is None else now) - command.ts
-        if age > max_age_s:
-            raise CommandRejected(f"ts is {age:.0f} s old, beyond the {max_age_s:g} s replay window "
-                                  "(replayed, or the clocks disagree)", "stale")
-        if age < -max_age_s:
-            raise CommandRejected(f"ts is {-age:.0f} s in the future, beyond the {max_age_s:g} s replay "
-                                  "window (the clocks disagree)", "stale")
-    return command
-
-
-def sign_command(command: Mapping[str, Any], key: bytes, *, ts: int | None = None,
-                 nonce: str | None = None) -> bytes:
-    """A signed command message: `command` plus ``ts`` (default now), ``nonce`` (default 128 random
-    bits, hex) and ``sig``, as canonical JSON. The command is validated first: a shape the companion
-    would refuse raises CommandRejected instead of being signed."""
-    doc = {k: v for k, v in command.items() if k != "sig"}
-    doc.setdefault("ts", int(time.time()) if ts is None else ts)
-    doc.setdefault("nonce", secrets.token_hex(16) if nonce is None else nonce)
-    try:
-        GROUND_COMMAND.validate_python(doc)
-    except ValidationError as e:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or 'cmd'}: {err['msg']}"
-                             for err in e.errors()[:3])
-        raise CommandRejected(f"invalid command: {problems}", "invalid") from None
-    doc["sig"] = command_signature(doc, key)
-    return json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
-
-
-def load_command_key(path: str | Path, what: str = "mqtt.command_key_file") -> bytes:
-    """The HMAC key: the file's bytes as they are. The file must be a regular file owned by this user
-    with no group or world permissions (0600 or stricter), and hold 32 to 4096 bytes."""
-    p = Path(path)
-    try:
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOCTTY", 0))
-    except OSError as e:
-        raise GroundLinkError(f"{what} {str(p)!r}: cannot open: {e.strerror or e}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise GroundLinkError(f"{what} {str(p)!r}: not a regular file")
-        if st.st_uid != os.geteuid():
-            raise GroundLinkError(f"{what} {str(p)!r}: owned by uid {st.st_uid}, not by this user "
-                                  f"(uid {os.geteuid()}); chown it to the service user")
-        if st.st_mode & 0o077:
-            raise GroundLinkError(f"{what} {str(p)!r}: mode {stat.S_IMODE(st.st_mode):04o} lets group or "
-                                  "others read it; chmod 600 it")
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            key = f.read(KEY_MAX_BYTES + 1)
-    except OSError as e:
-        raise GroundLinkError(f"{what} {str(p)!r}: cannot read: {e.strerror or e}") from None
-    finally:
-        os.close(fd)
-    if not KEY_MIN_BYTES <= len(key) <= KEY_MAX_BYTES:
-        raise GroundLinkError(f"{what} {str(p)!r}: {len(key)} bytes; a key has {KEY_MIN_BYTES} to "
-                              f"{KEY_MAX_BYTES} (head -c 32 /dev/urandom > FILE)")
-    return key
-
-
-# ---------------------------------------------------------------- seen nonces
-
-class NonceStore:
-    """The nonces of accepted commands, each with its ts, and a floor below which every ts is refused.
-
-    Invariant: every nonce ever accepted is listed or has ts ≤ floor, so no accepted command is
-    accepted twice, whatever the clock does. Entries older than the replay window are pruned (the
-    window refuses them anyway) and raise the floor to their ts; so does eviction beyond `capacity`.
-    With a `path` the store is loaded from it and written to it atomically (`write`); an unreadable
-    content starts with the floor at now + window, refusing every command signed before the start."""
-
-    def __init__(self, path: Path | None, *, max_age_s: float, now: float, capacity: int = MAX_SEEN_NONCES,
-                 logger: logging.Logger | None = None) -> None:
-        self.path, self.max_age_s, self.capacity = path, max_age_s, capacity
-        self._log = logger or _LOG
-        self._seen: dict[str, float] = {}
-        self.floor: float = -math.inf
-        if path is not None:
-            self._load(path, now)
-            self.prune(now)
-
-    @property
-    def persistent(self) -> bool:
-        """True when the nonces are kept in a file (they survive a restart)."""
-        return self.path is not None
-
-    def __len__(self) -> int:
-        return len(self._seen)
-
-    def _load(self, path: Path, now: float) -> None:
-        what = f"mqtt.nonce_file {str(path)!r}"
-        parent = path.parent
-        if not parent.is_dir():
-            raise GroundLinkError(f"{what}: directory {str(parent)!r} does not exist")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise GroundLinkError(f"{what}: directory {str(parent)!r} is not writable by this user")
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
-            return
-        except OSError as e:
-            raise GroundLinkError(f"{what}: cannot read: {e.strerror or e}") from None
-        try:
-            doc = json.loads(raw)
-            if not isinstance(doc, dict) or doc.get("version") != NONCE_FILE_VERSION:
-                raise ValueError("not a version 1 nonce file")
-            floor, nonces = doc["floor"], doc["nonces"]
-            if not (floor is None or isinstance(floor, int | float)) or not isinstance(nonces, dict) or \
-                    not all(isinstance(t, int | float) and math.isfinite(t) for t in nonces.values()):
-                raise ValueError("bad floor or nonces")
-        except (ValueError, KeyError, RecursionError) as e:
-            self.floor = now + self.max_age_s
-            self._log.error("MQTT: %s is unreadable (%s); every command signed before %.0f is refused",
-                            what, e, self.floor)
-            return
-        self.floor = -math.inf if floor is None else float(floor)
-        self._seen = {str(n): float(t) for n, t in nonces.items()}
-
-    def check(self, nonce: str, ts: float | None) -> None:
-        """Raise CommandRejected (kind ``replay``) when this nonce, or a ts this old, may have been
-        accepted before."""
-        if nonce in self._seen:
-            raise CommandRejected(f"nonce {nonce} was used before (a replay)", "replay")
-        if ts is not None and ts <= self.floor:
-            raise CommandRejected(f"ts {ts:.0f} is not after {self.floor:.0f}, the oldest nonce still "
-                                  "remembered (a possible replay)", "replay")
-
-    def add(self, nonce: str, ts: float | None, now: float) -> None:
-        """Remember an accepted nonce (with its ts; without one, with now), then prune."""
-        self._seen[nonce] = now if ts is None else ts
-        self.prune(now)
-
-    def prune(self, now: float) -> None:
-        """Forget nonces whose ts left the replay window, and the oldest beyond capacity."""
-        limit = now - self.max_age_s
-        gone = [n for n, t in self._seen.items() if t < limit]
-        excess = len(self._seen) - len(gone) - self.capacity
-        if excess > 0:
-            cut = sorted(t for t in self._seen.values() if t >= limit)[excess - 1]
-            gone += [n for n, t in self._seen.items() if limit <= t <= cut]
-        for n in gone:
-            self.floor = max(self.floor, self._seen.pop(n))
-
-    def snapshot(self) -> bytes:
-        """The file's content now (taken on the event loop; `write` it from any thread)."""
-        floor = None if self.floor == -math.inf else self.floor
-        return json.dumps({"version": NONCE_FILE_VERSION, "floor": floor, "nonces": self._seen},
-                          separators=(",", ":")).encode()
-
-    def write(self, data: bytes) -> None:
-        """Replace the file atomically (temporary file, fsync, rename, fsync of the directory)."""
-        if self.path is None:
-            return
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-            raise
-        with contextlib.suppress(OSError):  # not every file system lets a directory be fsynced
-            dfd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-
-
-# ---------------------------------------------------------------- helpers
-
-def backoff_delays(min_s: float, max_s: float, rng: random.Random) -> Iterator[float]:
-    """Reconnect delays: exponential from min_s to max_s, each drawn uniformly from [d/2, d]."""
-    d = min_s
-    while True:
-        yield rng.uniform(d / 2.0, d)
-        d = min(max_s, d * 2.0)
 
 
 def to_json_value(value: Any, _depth: int = 0) -> Any:
@@ -423,20 +115,10 @@ class RateLimitedLog:
         self._next[kind] = now + self._interval
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Topics:
-    status: str
-    event: str
-    cmd: str
-
-    @classmethod
-    def for_vehicle(cls, vehicle_id: str) -> Topics:
-        base = f"companion/{vehicle_id}"
-        return cls(f"{base}/status", f"{base}/event", f"{base}/cmd")
-
-
 @dataclasses.dataclass
 class LinkStats:
+    """What the link has done since it was made (counts; `rejected` by reason)."""
+
     connects: int = 0
     status_published: int = 0
     events_published: int = 0
@@ -451,57 +133,13 @@ class LinkStats:
     """Refused commands by `CommandRejected.kind`."""
 
 
-def _tls_context(cfg: MqttConfig) -> ssl.SSLContext | None:
-    if not cfg.tls:
-        return None
-    try:
-        ctx = ssl.create_default_context(cafile=cfg.tls_ca_file or None)
-        if cfg.tls_cert_file:
-            ctx.load_cert_chain(cfg.tls_cert_file, cfg.tls_key_file or None)
-    except (OSError, ssl.SSLError) as e:
-        raise GroundLinkError(f"mqtt TLS files (tls_ca_file / tls_cert_file / tls_key_file): {e}") from None
-    return ctx
-
-
-def _password(cfg: MqttConfig) -> str | None:
-    if cfg.password_file:
-        try:
-            return Path(cfg.password_file).read_text(encoding="utf-8").strip()
-        except (OSError, UnicodeDecodeError) as e:
-            raise GroundLinkError(f"mqtt.password_file {cfg.password_file!r}: cannot read: {e}") from None
-    return cfg.password or None
-
-
-def _check_authentication(cfg: MqttConfig, password: str | None) -> None:
-    """Refuse a broker connection that would be anonymous, unless mqtt.allow_anonymous says so."""
-    if cfg.allow_anonymous or (cfg.tls and cfg.tls_cert_file) or (cfg.username and password):
-        return
-    why = ("mqtt.username is set but there is no password (mqtt.password_file)" if cfg.username else
-           "mqtt.tls_cert_file is set but mqtt.tls = false" if cfg.tls_cert_file else
-           "no mqtt.username / mqtt.password_file and no TLS client certificate (mqtt.tls_cert_file)")
-    raise GroundLinkError(f"MQTT broker connection would be anonymous: {why}. Anyone who can reach the broker "
-                          "could then watch and, with a permissive broker, command; configure authentication, "
-                          "or set mqtt.allow_anonymous = true on purpose")
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-# ---------------------------------------------------------------- the link
-
 class GroundLink:
     """Status, events and commands between the companion and the ground over one MQTT connection."""
 
     def __init__(self, config: MqttConfig, *, logger: logging.Logger | None = None,
                  clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time,
                  rng: random.Random | None = None) -> None:
-        if not _VEHICLE_ID.match(config.vehicle_id):
+        if not VEHICLE_ID.match(config.vehicle_id):
             raise GroundLinkError(f"mqtt.vehicle_id {config.vehicle_id!r}: use 1-64 letters, digits, '_', '.', '-' "
                                   "(no '/', '+', '#' or spaces)")
         self._cfg = config
@@ -514,10 +152,10 @@ class GroundLink:
         self._password: str | None = None
         self._tls: ssl.SSLContext | None = None
         if config.enabled:  # a disabled link reads no file and checks nothing: it never connects
-            self._password = _password(config)
-            _check_authentication(config, self._password)
-            self._tls = _tls_context(config)
-            if self._password and not self._tls and not _is_loopback(config.host):
+            self._password = broker_password(config)
+            check_authentication(config, self._password)
+            self._tls = tls_context(config)
+            if self._password and not self._tls and not is_loopback(config.host):
                 self._log.warning("MQTT: the broker password goes to %s unencrypted (mqtt.tls = false)", config.host)
             if config.command_key_file:
                 self._key = load_command_key(config.command_key_file)
@@ -845,42 +483,3 @@ class GroundLink:
                 continue
             for command in batch:
                 self._enqueue(command)
-
-
-# ---------------------------------------------------------------- command line
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m companion.io.mqtt sign|verify --key FILE JSON``: sign a command, or check one."""
-    ap = argparse.ArgumentParser(prog="python -m companion.io.mqtt",
-                                 description="Sign a ground-link command, or check a signed one.")
-    sub = ap.add_subparsers(dest="action", required=True)
-    sp = sub.add_parser("sign", help="print the command with ts, nonce and sig added")
-    vp = sub.add_parser("verify", help="check a signed command's signature, shape and age")
-    for p in (sp, vp):
-        p.add_argument("--key", required=True, help="the command key file (mode 0600)")
-    sp.add_argument("command", help='the command as JSON, e.g. \'{"cmd": "abort", "reason": "test"}\'')
-    vp.add_argument("payload", help="the signed command as sent")
-    vp.add_argument("--max-age", type=float, default=30.0, help="replay window, s (default 30)")
-    args = ap.parse_args(argv)
-    try:
-        key = load_command_key(args.key, "--key")
-        if args.action == "sign":
-            try:
-                doc = json.loads(args.command)
-            except ValueError as e:
-                raise CommandRejected(f"not JSON: {e}", "malformed") from None
-            if not isinstance(doc, dict):
-                raise CommandRejected("not a JSON object", "malformed")
-            sys.stdout.write(sign_command(doc, key).decode() + "\n")
-        else:
-            cmd = parse_command(args.payload.encode(), max_bytes=len(args.payload.encode()), key=key,
-                                max_age_s=args.max_age)
-            sys.stdout.write(f"ok: {cmd.cmd}, ts {cmd.ts}, nonce {cmd.nonce}\n")
-    except GroundLinkError as e:
-        sys.stderr.write(f"{ap.prog} {args.action}: {e}\n")
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
