@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.sim.harness import Scenario
+from companion.sim.scenario import Scenario
 from companion.sim.surfaces import shared_surfaces
 from companion.sim.trial import run_trial, summarise_trials
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from companion.config import Config
-from companion.sim.harness import Fault, Scenario
+from companion.sim.scenario import Fault, Scenario
 from companion.sim.trial import run_trial
 
 

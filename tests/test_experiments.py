@@ -26,7 +26,8 @@ from companion.experiments.runner import (
     run_specs,
     write_report,
 )
-from companion.sim.harness import Fault, Scenario, SimHarness
+from companion.sim.harness import SimHarness
+from companion.sim.scenario import Fault, Scenario
 from companion.sim.world import Box, LayerSpec, World, WorldSpec, parse_world
 from companion.vision.camera import camera_from_dict
 

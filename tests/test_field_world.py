@@ -32,7 +32,8 @@ from companion.sim.field import (
     YawBehaviour,
     euler_zyx,
 )
-from companion.sim.harness import Scenario, SimHarness
+from companion.sim.harness import SimHarness
+from companion.sim.scenario import Scenario
 from companion.sim.vehicle import EkfErrors, MissionItem, SimVehicle, VehicleParams, ground_effect_gain
 from companion.sim.wind import FieldWind, GpsDrift, Wind, dryden_low_altitude
 from companion.sim.world import Box
@@ -503,7 +504,7 @@ def test_a_field_flight_flies_and_reports(tmp_path: Path) -> None:
 
 def test_scene_effects_hook_reaches_the_world_and_the_renderer(monkeypatch: pytest.MonkeyPatch) -> None:
     import companion.sim.harness as harness
-    from companion.sim.harness import SceneOptions
+    from companion.sim.scenario import SceneOptions
 
     seen: dict[str, Any] = {}
     real_default = harness.World.default

@@ -14,7 +14,7 @@ from mqtt_broker import MOSQUITTO, Broker
 from companion.config import MqttConfig
 from companion.io.mqtt import GroundLink
 from companion.report.replay import replay
-from companion.sim.harness import Fault, Scenario
+from companion.sim.scenario import Fault, Scenario
 from companion.sim.trial import run_trial
 
 pytestmark = pytest.mark.slow

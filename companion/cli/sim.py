@@ -14,7 +14,7 @@ from companion.argtypes import finite_float
 from companion.config import ConfigError, load_config
 from companion.landing.machine import LandingState
 from companion.sim.field import EFFECTS, PROFILES
-from companion.sim.harness import HARNESS_FAULTS, SCENE_EFFECTS, SCENE_FAULTS, TRIAL_FAULTS, Fault, Scenario
+from companion.sim.scenario import HARNESS_FAULTS, SCENE_EFFECTS, SCENE_FAULTS, TRIAL_FAULTS, Fault, Scenario
 from companion.sim.trial import run_trial, summarise_trials
 
 
@@ -50,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="KIND@STATE[:SECONDS]",
                    help="inject a fault when the app enters STATE (repeatable), e.g. link_loss@DESCEND_MATCH:10, "
                         "no_land_detect@FINAL_DESCENT, range_dropout@ASCEND_RECORD:2; kinds: "
-                        "companion.sim.harness.HARNESS_FAULTS and abort, sigterm, disk_full, read_only, kill_app")
+                        "companion.sim.scenario.HARNESS_FAULTS and abort, sigterm, disk_full, read_only, kill_app")
 
 
 def _scenario(args: argparse.Namespace, seed: int) -> Scenario:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import DataMissing
-from companion.sim.harness import Scenario, takeoff_path
+from companion.sim.scenario import Scenario, takeoff_path
 from companion.sim.world import ASSETS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]

@@ -14,7 +14,7 @@ from typing import Any
 
 from companion.experiments.data import ENVIRONMENTS, THESIS_STATE_ESTIMATE, Environment, data_dir, texture
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, share, std
-from companion.sim.harness import Scenario
+from companion.sim.scenario import Scenario
 
 NAME = "environments"
 TITLE = "Precision landing vs state-estimate landing in four environments (thesis Table 4.2)"

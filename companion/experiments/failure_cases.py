@@ -31,7 +31,7 @@ import numpy as np
 from companion.experiments.data import FT, VAN, climb_bearing, lawn_world
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, median, share
 from companion.experiments.scene_change import van_setup
-from companion.sim.harness import Fault, Scenario
+from companion.sim.scenario import Fault, Scenario
 
 NAME = "failure-cases"
 TITLE = "The thesis' failure cases, with our mitigations on and off"

@@ -34,8 +34,8 @@ from companion.experiments import environments
 from companion.experiments.data import ENVIRONMENTS, data_dir
 from companion.experiments.runner import LANDING_STATES, Report, TrialSpec, by_group, fmt
 from companion.geometry import rot_2d
-from companion.sim.harness import Fault, Scenario, build_world, sensor_effects
 from companion.sim.render import Renderer
+from companion.sim.scenario import Fault, Scenario, build_world, sensor_effects
 from companion.sim.vehicle import VehicleParams
 from companion.teach.store import KeyframeStore, StoredKeyframe
 from companion.types import Attitude, Fix, Frame
@@ -94,62 +94,91 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
 
     Returns per lens: frames tried, failed, failed_pct and (height_m, ok) per frame. Raises ValueError if
     the flight record is incomplete."""
-    try:
-        land = json.loads((flight / "landing.json").read_text())
-        meta = json.loads((flight / "meta.json").read_text())
-        sc = _scenario(land["scenario"])
-        vision = VisionConfig.model_validate(meta["vision"])
-        records = [json.loads(line) for line in (flight / "frames.jsonl").read_text().splitlines() if line.strip()]
-    except (OSError, KeyError, ValueError, TypeError) as e:
-        raise ValueError(f"{flight}: incomplete flight record ({e})") from None
-    world = build_world(sc)
-    for f in sc.faults:  # the scene as it was during the landing
-        if f.kind == "move_box":
-            world.move_object(f.name, f.north, f.east)
-    src = KeyframeStore.open(flight / meta.get("store", "teach.sqlite"))
-    kfs, ground = src.load(), src.meta("ground")
-    src.close()
-    truth = {round(float(r["sim_t"]), 6): r["truth"] for r in records if "sim_t" in r and "truth" in r}
-    landing = [r for r in records if r.get("state") in LANDING_STATES and "attempt" in r and "truth" in r]
-    bias = VehicleParams().yaw_bias_rad
+    rec = _Recorded.load(flight)
+    return {lens: rec.resee(lens, every, keep_frames) for lens in lenses}
 
-    def pose(tr: list[float]) -> np.ndarray:
+
+class _Recorded:
+    """One recorded flight, as the re-seeing needs it: its world (as it was during the landing), its
+    keyframes, the landing attempts with their true poses and body rates, and the displaced poses."""
+
+    def __init__(self, flight: Path, sc: Scenario, vision: VisionConfig, records: list[dict[str, Any]],
+                 meta: dict[str, Any]) -> None:
+        self.flight, self.sc, self.vision = flight, sc, vision
+        world = self.world = build_world(sc)
+        for f in sc.faults:  # the scene as it was during the landing
+            if f.kind == "move_box":
+                world.move_object(f.name, f.north, f.east)
+        src = KeyframeStore.open(flight / meta.get("store", "teach.sqlite"))
+        self.kfs, self.ground = src.load(), src.meta("ground")
+        src.close()
+        self.truth = {round(float(r["sim_t"]), 6): r["truth"] for r in records if "sim_t" in r and "truth" in r}
+        self.landing = [r for r in records if r.get("state") in LANDING_STATES and "attempt" in r and "truth" in r]
+        self.bias = VehicleParams().yaw_bias_rad
+        self.rates = _body_rates(self.landing)
+        self.kf_yaw = {kf.info.index: kf.info.yaw for kf in self.kfs}
+        drng = np.random.default_rng([sc.seed, 0xD15])
+        self.displaced = {k: [(frac, float(drng.uniform(-math.pi, math.pi))) for frac in DISPLACE_FRACTIONS]
+                          for k in range(0, len(self.landing), DISPLACE_EVERY)}
+
+    @classmethod
+    def load(cls, flight: Path) -> _Recorded:
+        """Read landing.json, meta.json and frames.jsonl; ValueError names an incomplete record."""
+        try:
+            land = json.loads((flight / "landing.json").read_text())
+            meta = json.loads((flight / "meta.json").read_text())
+            sc = _scenario(land["scenario"])
+            vision = VisionConfig.model_validate(meta["vision"])
+            records = [json.loads(line) for line in (flight / "frames.jsonl").read_text().splitlines() if line.strip()]
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise ValueError(f"{flight}: incomplete flight record ({e})") from None
+        return cls(flight, sc, vision, records, meta)
+
+    def pose(self, tr: list[float]) -> np.ndarray:
         n, e, h = (float(x) for x in tr)
-        return np.array([n, e, -(h + world.height_at(n, e))])
+        return np.array([n, e, -(h + self.world.height_at(n, e))])
 
-    rates: list[tuple[float, float, float]] = []
-    for k, r in enumerate(landing):  # body rates by finite differences of the recorded attitude
-        p = landing[k - 1] if k else None
-        dt = float(r["attempt"]["t"]) - float(p["attempt"]["t"]) if p else 0.0
-        if p and 0.0 < dt <= 0.15:
-            a, b = r["attempt"]["att"], p["attempt"]["att"]
-            rates.append(((a[0] - b[0]) / dt, (a[1] - b[1]) / dt, math.remainder(a[2] - b[2], 2 * math.pi) / dt))
-        else:
-            rates.append((0.0, 0.0, 0.0))
-    kf_yaw = {kf.info.index: kf.info.yaw for kf in kfs}
-    drng = np.random.default_rng([sc.seed, 0xD15])
-    displaced = {k: [(frac, float(drng.uniform(-math.pi, math.pi))) for frac in DISPLACE_FRACTIONS]
-                 for k in range(0, len(landing), DISPLACE_EVERY)}
-    out: dict[str, Any] = {}
-    for lens in lenses:
+    def resee(self, lens: str, every: int, keep_frames: bool) -> dict[str, Any]:
+        """Teach and land again through `lens`; the result of that lens (see resee_flight)."""
         cam = load_camera(lens)
+        vision = self.vision
         vcfg = vision.model_copy(update={"virtual_fov_deg": VIRTUAL_FOV_DEG[lens]}) if lens in VIRTUAL_FOV_DEG else vision
         loc = Localizer(cam, vcfg)
-        renderer = Renderer(cam, world, sensor_effects(sc), seed=sc.seed)
-        rdir = flight / f"seen_{lens}"
+        renderer = Renderer(cam, self.world, sensor_effects(self.sc), seed=self.sc.seed)
+        rdir = self.flight / f"seen_{lens}"
         shutil.rmtree(rdir, ignore_errors=True)
         (rdir / "live").mkdir(parents=True)
         chash = calibration_hash(cam)
+        feats = self._reteach(lens, rdir, chash, loc, renderer)
+        rows: list[tuple[float, bool]] = []
+        moved: dict[str, list[int]] = {f"{frac:g}": [0, 0] for frac in DISPLACE_FRACTIONS}  # tried, failed
+        with (rdir / "frames.jsonl").open("w", encoding="utf-8") as fh:
+            for k in range(0, len(self.landing), max(1, every)):
+                ok, rec = self._relocate(k, loc, renderer, feats, rdir, keep_frames, moved)
+                rows.append((float(self.landing[k]["truth"][2]), ok))
+                fh.write(json.dumps(rec) + "\n")
+        (rdir / "meta.json").write_text(json.dumps({"camera": lens, "calibration_hash": chash,
+                                                    "store": "teach.sqlite", "vision": vcfg.model_dump()}, indent=2))
+        if not keep_frames:
+            for suffix in ("", "-wal", "-shm"):
+                Path(str(rdir / "teach.sqlite") + suffix).unlink(missing_ok=True)
+        failed = sum(not ok for _, ok in rows)
+        return {"frames": len(rows), "failed": failed, "keyframes": len(feats),
+                "failed_pct": round(100.0 * failed / len(rows), 2) if rows else None,
+                "per_frame": [[round(h, 2), ok] for h, ok in rows], "record": str(rdir), "displaced": moved}
+
+    def _reteach(self, lens: str, rdir: Path, chash: str, loc: Localizer, renderer: Renderer) -> dict[int, Any]:
+        """Each recorded keyframe rendered again at its true pose through this lens, into a new store."""
         store = KeyframeStore.create(rdir / "teach.sqlite", chash, f"seen-{lens}")
-        if ground:
-            store.set_meta("ground", ground)
+        if self.ground:
+            store.set_meta("ground", self.ground)
         feats = {}
-        for kf in kfs:
+        for kf in self.kfs:
             i = kf.info
-            tr = truth.get(round(float(i.t), 6))
+            tr = self.truth.get(round(float(i.t), 6))
             if tr is None:
                 continue
-            img = renderer.render(pose(tr), i.roll, i.pitch, i.yaw - bias, t=float(i.t))
+            img = renderer.render(self.pose(tr), i.roll, i.pitch, i.yaw - self.bias, t=float(i.t))
             try:
                 gf = loc.describe(img, i.roll, i.pitch, i.height_m)
             except ValueError:
@@ -158,51 +187,55 @@ def resee_flight(flight: Path, lenses: tuple[str, ...] = LENSES, every: int = EV
             feats[i.index] = gf
         store.set_meta("complete", "1")
         store.close()
-        rows: list[tuple[float, bool]] = []
-        moved: dict[str, list[int]] = {f"{frac:g}": [0, 0] for frac in DISPLACE_FRACTIONS}  # tried, failed
-        with (rdir / "frames.jsonl").open("w", encoding="utf-8") as fh:
-            for k in range(0, len(landing), max(1, every)):
-                r = landing[k]
-                a = r["attempt"]
-                att = Attitude(float(a["t"]), *(float(x) for x in a["att"]))
-                img = renderer.render(pose(r["truth"]), att.roll, att.pitch, att.yaw - bias, body_rates=rates[k],
-                                      t=float(r.get("sim_t", a["t"])))
-                pred = [None if p is None else (float(p[0]), float(p[1])) for p in a["pred"]]
-                res = locate_in_order(loc, Frame(att.t, img, int(r.get("seq") or 0)), att, float(a["h"]), a["kfs"],
-                                      pred, feats)
-                rows.append((float(r["truth"][2]), isinstance(res, Fix)))
-                name = f"live/{int(r.get('seq') or k):07d}.png"
-                if keep_frames:
-                    cv2.imwrite(str(rdir / name), img)
-                rec: dict[str, Any] = {"t": a["t"], "seq": r.get("seq"), "state": r.get("state"), "attempt": a,
-                                       "image": name if keep_frames else None}
-                if isinstance(res, Fix):
-                    rec["fix"] = {"kf": res.keyframe, "dx": res.dx, "dy": res.dy, "dyaw": res.dyaw,
-                                  "inliers": res.inliers}
-                else:
-                    rec["nofix"] = {"kf": res.keyframe, "reason": res.reason.name}
-                fh.write(json.dumps(rec) + "\n")
-                for frac, phi in displaced.get(k, []):
-                    h = float(r["truth"][2])
-                    d = frac * h * np.array([math.cos(phi), math.sin(phi)])
-                    tr = [float(r["truth"][0]) + d[0], float(r["truth"][1]) + d[1], h]
-                    img = renderer.render(pose(tr), att.roll, att.pitch, att.yaw - bias, body_rates=rates[k],
-                                          t=float(r.get("sim_t", a["t"])))
-                    dpred = [None if p is None else _moved(p, rot_2d(-kf_yaw.get(i, 0.0)) @ d)
-                             for p, i in zip(pred, a["kfs"], strict=True)]
-                    res = locate_in_order(loc, Frame(att.t, img, 0), att, float(a["h"]), a["kfs"], dpred, feats)
-                    moved[f"{frac:g}"][0] += 1
-                    moved[f"{frac:g}"][1] += not isinstance(res, Fix)
-        (rdir / "meta.json").write_text(json.dumps({"camera": lens, "calibration_hash": chash,
-                                                    "store": "teach.sqlite", "vision": vcfg.model_dump()}, indent=2))
-        if not keep_frames:
-            for suffix in ("", "-wal", "-shm"):
-                Path(str(rdir / "teach.sqlite") + suffix).unlink(missing_ok=True)
-        failed = sum(not ok for _, ok in rows)
-        out[lens] = {"frames": len(rows), "failed": failed, "keyframes": len(feats),
-                     "failed_pct": round(100.0 * failed / len(rows), 2) if rows else None,
-                     "per_frame": [[round(h, 2), ok] for h, ok in rows], "record": str(rdir), "displaced": moved}
-    return out
+        return feats
+
+    def _relocate(self, k: int, loc: Localizer, renderer: Renderer, feats: dict[int, Any], rdir: Path,
+                  keep_frames: bool, moved: dict[str, list[int]]) -> tuple[bool, dict[str, Any]]:
+        """Landing attempt k seen again (and at its displaced poses, counted in `moved`): whether it
+        localised, and its record line."""
+        r = self.landing[k]
+        a = r["attempt"]
+        att = Attitude(float(a["t"]), *(float(x) for x in a["att"]))
+        t_render = float(r.get("sim_t", a["t"]))
+        img = renderer.render(self.pose(r["truth"]), att.roll, att.pitch, att.yaw - self.bias,
+                              body_rates=self.rates[k], t=t_render)
+        pred = [None if p is None else (float(p[0]), float(p[1])) for p in a["pred"]]
+        res = locate_in_order(loc, Frame(att.t, img, int(r.get("seq") or 0)), att, float(a["h"]), a["kfs"], pred, feats)
+        name = f"live/{int(r.get('seq') or k):07d}.png"
+        if keep_frames:
+            cv2.imwrite(str(rdir / name), img)
+        rec: dict[str, Any] = {"t": a["t"], "seq": r.get("seq"), "state": r.get("state"), "attempt": a,
+                               "image": name if keep_frames else None}
+        if isinstance(res, Fix):
+            rec["fix"] = {"kf": res.keyframe, "dx": res.dx, "dy": res.dy, "dyaw": res.dyaw, "inliers": res.inliers}
+        else:
+            rec["nofix"] = {"kf": res.keyframe, "reason": res.reason.name}
+        for frac, phi in self.displaced.get(k, []):
+            h = float(r["truth"][2])
+            d = frac * h * np.array([math.cos(phi), math.sin(phi)])
+            tr = [float(r["truth"][0]) + d[0], float(r["truth"][1]) + d[1], h]
+            dimg = renderer.render(self.pose(tr), att.roll, att.pitch, att.yaw - self.bias, body_rates=self.rates[k],
+                                   t=t_render)
+            dpred = [None if p is None else _moved(p, rot_2d(-self.kf_yaw.get(i, 0.0)) @ d)
+                     for p, i in zip(pred, a["kfs"], strict=True)]
+            dres = locate_in_order(loc, Frame(att.t, dimg, 0), att, float(a["h"]), a["kfs"], dpred, feats)
+            moved[f"{frac:g}"][0] += 1
+            moved[f"{frac:g}"][1] += not isinstance(dres, Fix)
+        return isinstance(res, Fix), rec
+
+
+def _body_rates(landing: list[dict[str, Any]]) -> list[tuple[float, float, float]]:
+    """Body rates of each landing attempt by finite differences of the recorded attitude (0 at a gap)."""
+    rates: list[tuple[float, float, float]] = []
+    for k, r in enumerate(landing):
+        p = landing[k - 1] if k else None
+        dt = float(r["attempt"]["t"]) - float(p["attempt"]["t"]) if p else 0.0
+        if p and 0.0 < dt <= 0.15:
+            a, b = r["attempt"]["att"], p["attempt"]["att"]
+            rates.append(((a[0] - b[0]) / dt, (a[1] - b[1]) / dt, math.remainder(a[2] - b[2], 2 * math.pi) / dt))
+        else:
+            rates.append((0.0, 0.0, 0.0))
+    return rates
 
 
 def _moved(pred: tuple[float, float], d: np.ndarray) -> tuple[float, float]:

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from companion.config import Config, ConfigError, config_from_dict
-from companion.sim.harness import Scenario
+from companion.sim.scenario import Scenario
 
 #: states in which the app flies the vehicle (the landing proper)
 LANDING_STATES = frozenset({"RETURN", "DESCEND_MATCH", "RECOVERY_CLIMB", "HOLD_1M", "FINAL_DESCENT"})

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.experiments.runner import Report, TrialSpec, fmt
-from companion.sim.harness import Fault, Scenario
+from companion.sim.scenario import Fault, Scenario
 
 NAME = "safety"
 TITLE = "Fault matrix: every fault × landing state, flown through the whole app"

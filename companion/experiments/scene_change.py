@@ -19,7 +19,7 @@ import numpy as np
 
 from companion.experiments.data import FT, climb_bearing, lawn_world, van_centre
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, median, share
-from companion.sim.harness import Fault, Scenario
+from companion.sim.scenario import Fault, Scenario
 
 NAME = "scene-change"
 TITLE = "Scene change: the van moved between takeoff and landing (thesis Fig. 4.3)"

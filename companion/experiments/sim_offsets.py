@@ -14,7 +14,7 @@ from typing import Any
 
 from companion.experiments.data import packaged_texture
 from companion.experiments.runner import Report, TrialSpec, errors, fmt, mean, std
-from companion.sim.harness import Scenario
+from companion.sim.scenario import Scenario
 
 NAME = "sim-offsets"
 TITLE = "Simulated landings from an offset start (thesis Table 4.1)"

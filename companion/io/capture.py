@@ -186,6 +186,18 @@ def _gstreamer_hint(source: CameraSource) -> str:
 
 
 @dataclass
+class _ReaderState:
+    """What the capture thread carries from one turn to the next."""
+
+    next_open: float
+    last_good: float
+    next_due: float
+    cap: Grabber | None = None
+    open_failing: bool = False
+    seq: int = 0
+
+
+@dataclass
 class _Stats:
     captured: int = 0
     bad_frames: int = 0
@@ -243,77 +255,90 @@ class OpenCVCamera:
         return cap
 
     def _reader(self) -> None:
-        cfg, clock, log = self._cfg, self._clock, self._log
-        period = 1.0 / cfg.fps if self.source.finite else 0.0
-        cap: Grabber | None = None
-        next_open = -math.inf
-        last_good = clock()
-        open_failing = False
-        next_due = clock()
-        seq = 0
+        """The capture thread: open (and reopen) the source, grab at the frame rate, keep the newest."""
+        st = _ReaderState(next_open=-math.inf, last_good=self._clock(), next_due=self._clock())
         try:
             while not self._stop.is_set():
-                now = clock()
-                if cap is None:
-                    if now < next_open:
-                        self._stop.wait(min(next_open - now, 0.1))
-                        continue
-                    cap = self._open()
-                    if cap is None:
-                        next_open = clock() + cfg.reconnect_s
-                        if not open_failing:
-                            log.warning("camera %s: cannot open%s; retrying every %.1f s", self.source,
-                                        _gstreamer_hint(self.source), cfg.reconnect_s)
-                            open_failing = True
-                        if self.source.finite:
-                            self._open_error = f"camera {self.source}: cannot open (no readable images or video)"
-                            break
-                        continue
-                    log.info("camera %s: open", self.source)
-                    open_failing = False
-                    last_good = clock()
-                if period:
-                    wait = next_due - clock()
-                    if wait > 0 and self._stop.wait(wait):
-                        break
-                ok = cap.grab()
-                t = clock()
-                if not ok:
-                    if self.source.finite and _source_finished(cap):
-                        log.info("camera %s: end of source after %d frames", self.source, seq)
-                        break
-                    if t - last_good > cfg.reconnect_s:
-                        log.warning("camera %s: no frame for %.1f s; reopening", self.source, t - last_good)
-                        cap.release()
-                        cap = None
-                        self.stats.reconnects += 1
-                        next_open = t  # reopen at once, then every reconnect_s while it fails
-                        last_good = t
-                        continue
-                    self._stop.wait(RETRY_IDLE_S)
-                    continue
-                ok, img = cap.retrieve()
-                mono = to_mono(img) if ok else None
-                if mono is None:
-                    self.stats.bad_frames += 1
-                    continue
-                last_good = t
-                next_due = max(next_due + period, t) if period else t
-                with self._lock:
-                    self._latest = Frame(t=t, image=mono, seq=seq)
-                seq += 1
-                self.stats.captured += 1
-                self._notify()
+                if not self._read_once(st):
+                    break
         except Exception:  # the thread must report, not vanish silently
-            log.exception("camera %s: reader thread failed", self.source)
+            self._log.exception("camera %s: reader thread failed", self.source)
             self.stats.thread_failures += 1
             self._failed = True
         finally:
-            if cap is not None:
+            if st.cap is not None:
                 with contextlib.suppress(cv2.error):
-                    cap.release()
+                    st.cap.release()
             self._finished = True
             self._notify()
+
+    def _read_once(self, st: _ReaderState) -> bool:
+        """One turn of the capture thread: (re)open when closed, else grab one frame. False: stop."""
+        cfg, clock, log = self._cfg, self._clock, self._log
+        period = 1.0 / cfg.fps if self.source.finite else 0.0
+        now = clock()
+        if st.cap is None:
+            opened = self._reopen(st, now)
+            if opened != "open":
+                return opened == "retry"
+        if period:
+            wait = st.next_due - clock()
+            if wait > 0 and self._stop.wait(wait):
+                return False
+        cap = st.cap
+        assert cap is not None  # opened above
+        ok = cap.grab()
+        t = clock()
+        if not ok:
+            if self.source.finite and _source_finished(cap):
+                log.info("camera %s: end of source after %d frames", self.source, st.seq)
+                return False
+            if t - st.last_good > cfg.reconnect_s:
+                log.warning("camera %s: no frame for %.1f s; reopening", self.source, t - st.last_good)
+                cap.release()
+                st.cap = None
+                self.stats.reconnects += 1
+                st.next_open = t  # reopen at once, then every reconnect_s while it fails
+                st.last_good = t
+                return True
+            self._stop.wait(RETRY_IDLE_S)
+            return True
+        ok, img = cap.retrieve()
+        mono = to_mono(img) if ok else None
+        if mono is None:
+            self.stats.bad_frames += 1
+            return True
+        st.last_good = t
+        st.next_due = max(st.next_due + period, t) if period else t
+        with self._lock:
+            self._latest = Frame(t=t, image=mono, seq=st.seq)
+        st.seq += 1
+        self.stats.captured += 1
+        self._notify()
+        return True
+
+    def _reopen(self, st: _ReaderState, now: float) -> str:
+        """Open the source when it is time to try: "open" (grab now), "retry" (later) or "stop" (a finite
+        source that cannot be opened)."""
+        cfg, clock, log = self._cfg, self._clock, self._log
+        if now < st.next_open:
+            self._stop.wait(min(st.next_open - now, 0.1))
+            return "retry"
+        st.cap = self._open()
+        if st.cap is None:
+            st.next_open = clock() + cfg.reconnect_s
+            if not st.open_failing:
+                log.warning("camera %s: cannot open%s; retrying every %.1f s", self.source,
+                            _gstreamer_hint(self.source), cfg.reconnect_s)
+                st.open_failing = True
+            if self.source.finite:
+                self._open_error = f"camera {self.source}: cannot open (no readable images or video)"
+                return "stop"
+            return "retry"
+        log.info("camera %s: open", self.source)
+        st.open_failing = False
+        st.last_good = clock()
+        return "open"
 
     def _start(self) -> None:
         loop = asyncio.get_running_loop()

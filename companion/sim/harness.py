@@ -22,166 +22,32 @@ import asyncio
 import math
 import time
 from collections.abc import AsyncIterator
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 
 from companion.errors import SensorError
 from companion.geometry import r_world_body
-from companion.ports import FrameSlot
-from companion.sim.field import PROFILES, FieldProfile, LensCamera, StreamClock, effect_rng, euler_zyx
-from companion.sim.render import Renderer, SensorEffects
+from companion.sim.field import FieldProfile, LensCamera, StreamClock, effect_rng, euler_zyx
+from companion.sim.render import Renderer
+from companion.sim.scenario import (
+    LOGGED_HERE,
+    PILOT_LANDS_AFTER_S,
+    SCENE_EFFECTS,
+    SCENE_FAULTS,
+    Fault,
+    Scenario,
+    build_world,
+    scene_effects,
+    sensor_effects,
+    takeoff_path,
+    vegetated,
+)
 from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams
 from companion.sim.wind import FieldWind, GpsDrift, Wind
 from companion.sim.world import World
 from companion.types import FlightMode, Frame, Range
 from companion.vision.camera import CameraModel, load_camera
-
-#: fault kinds handled by SimHarness._scene_faults (they change the world or the airframe's attitude)
-SCENE_FAULTS = frozenset({"move_box", "wobble"})
-#: fault kinds the harness itself acts on while they are active (see SimHarness._apply_faults); others
-#: ("kill_app", "corrupt_store", "abort", "sigterm", "command_flood", "disk_full", "read_only") are acted on
-#: by companion.sim.trial
-HARNESS_FAULTS = frozenset({
-    "camera_stall", "range_stall", "pilot_mode", "gust", "link_loss", "refuse_mode", "freeze_position",
-    "freeze_attitude", "ekf_jump", "range_spike", "range_dropout", "camera_exception", "garbage_frames",
-    "no_land_detect"})
-#: the scripted pilot who took over (fault pilot_mode) switches from LOITER to LAND this long after (s)
-PILOT_LANDS_AFTER_S = 5.0
-#: fault kinds companion.sim.trial acts on
-TRIAL_FAULTS = frozenset({"kill_app", "corrupt_store", "abort", "sigterm", "command_flood", "disk_full", "read_only"})
-#: faults that SimHarness._apply_faults logs when they begin (the others log themselves)
-LOGGED_HERE = (HARNESS_FAULTS - {"pilot_mode", "gust"}) | {"disk_full", "read_only"}
-
-
-@dataclass
-class Fault:
-    """A scripted fault: `kind` happens when the landing state is `state` (or at sim time `t`)."""
-
-    kind: str  # one of HARNESS_FAULTS, SCENE_FAULTS or the trial's kinds (kill_app, abort, sigterm, ...)
-    t: float | None = None
-    state: str | None = None
-    below_m: float | None = None  # and the vehicle is below this height
-    duration_s: float = 3.0
-    value: float = 0.0
-    # scene faults (see SimHarness._scene_faults): "move_box" moves box `name` to (north, east);
-    # "wobble" rocks the airframe by ±`value` deg in roll and pitch at about `hz`
-    name: str = ""
-    north: float = 0.0
-    east: float = 0.0
-    hz: float = 2.0
-
-
-@dataclass
-class Scenario:
-    """One simulated flight. Everything random is derived from `seed`."""
-
-    seed: int = 0
-    world: str | None = None
-    ground: str | None = None
-    gsd_m_per_px: float | None = None
-    surface: str | None = None  # a texture file for World.from_surface
-    surface_gsd: float | None = None
-    wind_m_s: float = 3.0
-    gust_m_s: float = 5.0
-    wind_from_deg: float | None = None
-    offset_m: float | None = None  # GPS/EKF drift at landing; random 1-3 m if None
-    path: str = "diagonal"  # straight | diagonal | curved
-    lens: str = "fisheye"
-    climb_to_m: float = 10.0
-    fly_out_m: float | None = None  # random 20-50 m if None
-    rtl_alt_final_m: float = 8.0
-    effects: bool = True
-    faults: list[Fault] = field(default_factory=list)
-    exposure_s: float | None = None  # camera exposure (motion blur from body rates); None: the renderer's default
-    time_limit_s: float = 400.0
-    range_max_m: float = 40.0  # the simulated rangefinder's maximum range (DISTANCE_SENSOR max_distance)
-    autopilot_precland: bool = False  # the autopilot's own precision landing on LANDING_TARGET (landing_target mode)
-    profile: str = "ideal"  # world profile: "ideal" or "field" (companion.sim.field, docs/world.md)
-    field_off: list[str] = field(default_factory=list)  # field effects switched off (names of field.EFFECTS)
-
-    def __post_init__(self) -> None:
-        if self.profile not in PROFILES:
-            raise ValueError(f"unknown world profile {self.profile!r} (one of {', '.join(PROFILES)})")
-
-    def rng(self) -> np.random.Generator:
-        return np.random.default_rng(self.seed)
-
-
-#: names of the scene effects (companion.sim.scene.FieldScene: light, ground, people, downwash), switchable
-#: through Scenario.field_off like the others
-SCENE_EFFECTS: tuple[str, ...] = ("light", "clouds", "sun_motion", "exposure", "shadows", "relief", "objects",
-                                  "people", "downwash")
-
-
-@dataclass
-class SceneOptions:
-    """Keyword options for the World constructor and the Renderer that a world profile asks for."""
-
-    world: dict[str, Any] = field(default_factory=dict)
-    renderer: dict[str, Any] = field(default_factory=dict)
-
-
-def scene_effects(sc: Scenario) -> SceneOptions:
-    """The hook for the scene's field effects (light, ground patterns, relief, people, downwash): the
-    World and Renderer options that `sc.profile` (and `sc.field_off`, `sc.seed`) ask for. build_world passes
-    `world` to the World constructor it calls and SimHarness passes `renderer` to Renderer(...). The ideal
-    profile asks for none; the field profile's scene options are filled in here as companion.sim.world and
-    companion.sim.render offer them."""
-    return SceneOptions()
-
-
-#: words in a surface's or world's name that say it is vegetated (the rangefinder sees the grass tops)
-VEGETATION = ("grass", "lawn", "moss", "meadow", "default")
-
-
-def vegetated(sc: Scenario) -> bool:
-    """Whether the scenario's ground is grass: named so, or the default world (a lawn in a park)."""
-    name = sc.surface or sc.ground or sc.world
-    return name is None or any(w in Path(name).name.lower() for w in VEGETATION)
-
-
-def sensor_effects(sc: Scenario) -> SensorEffects | None:
-    """The camera effects of a scenario (None: the renderer's defaults)."""
-    if not sc.effects:
-        return SensorEffects.none()
-    if sc.exposure_s is not None:
-        return SensorEffects(motion_blur_exposure_s=sc.exposure_s)
-    return None
-
-
-def build_world(sc: Scenario, options: SceneOptions | None = None) -> World:
-    kw = (options or scene_effects(sc)).world
-    if sc.world:
-        return World.from_file(sc.world, **kw)
-    if sc.ground:
-        return World.from_image(sc.ground, sc.gsd_m_per_px or 0.01, seed=sc.seed, **kw)
-    if sc.surface:
-        return World.from_surface(sc.surface, sc.surface_gsd or 0.002, seed=sc.seed, **kw)
-    return World.default(**kw)
-
-
-def takeoff_path(sc: Scenario) -> list[MissionItem]:
-    """The teach climb: straight up, diagonal (thesis Table 4.1 style) or curved, to climb_to_m."""
-    r = sc.rng()
-    top = sc.climb_to_m
-    if sc.path == "straight":
-        return [MissionItem(0.0, 0.0, top, 0.8)]
-    ang = r.uniform(0, 2 * math.pi)
-    if sc.path == "diagonal":
-        d = r.uniform(2.0, 4.0)
-        return [MissionItem(d * math.cos(ang), d * math.sin(ang), top, 0.8)]
-    if sc.path == "curved":
-        items = []
-        rad = r.uniform(1.5, 3.0)
-        for i in range(1, 9):
-            a = ang + i * math.pi / 8
-            items.append(MissionItem(rad * (math.cos(a) - math.cos(ang)), rad * (math.sin(a) - math.sin(ang)),
-                                     top * i / 8, 0.8))
-        return items
-    raise ValueError(f"unknown path {sc.path!r} (straight, diagonal, curved)")
 
 
 class SimHarness:
@@ -194,8 +60,17 @@ class SimHarness:
         self.sc = sc
         self.fps = fps
         r = sc.rng()
-        self.field = f = field_profile if field_profile is not None else \
+        self.field = field_profile if field_profile is not None else \
             FieldProfile.for_profile(sc.profile, sc.seed, sc.field_off, SCENE_EFFECTS)
+        self._build_scene(sc, world, camera, field_profile)
+        self._build_vehicle(sc, r, field_profile)
+        self._build_sensors(sc, fps, range_min_m)
+        self._reset_faults(sc)
+
+    def _build_scene(self, sc: Scenario, world: World | None, camera: CameraModel | None,
+                     field_profile: FieldProfile | None) -> None:
+        """The world, the calibration the app loads, the true lens and the renderer."""
+        f = self.field
         scene = scene_effects(sc)
         self.world = world or build_world(sc, scene)
         #: the calibration the app loads; the renderer sees the true lens (field: another one)
@@ -209,6 +84,11 @@ class SimHarness:
             off = set(sc.field_off)
             render_kw["scene"] = FieldScene.from_seed(sc.seed, self.world, **{k: k not in off for k in SCENE_EFFECTS})
         self.renderer = Renderer(self.true_camera, self.world, sensor_effects(sc), seed=sc.seed, **render_kw)
+
+    def _build_vehicle(self, sc: Scenario, r: np.random.Generator, field_profile: FieldProfile | None) -> None:
+        """The simulated vehicle in its wind; the scenario's draws (wind direction, GPS offset, fly-out,
+        start heading) come from `r` in this order."""
+        f = self.field
         wind_from = sc.wind_from_deg if sc.wind_from_deg is not None else float(r.uniform(0, 360))
         offset = sc.offset_m if sc.offset_m is not None else float(r.uniform(1.0, 3.0))
         self.fly_out = sc.fly_out_m if sc.fly_out_m is not None else float(r.uniform(20.0, 50.0))
@@ -222,6 +102,10 @@ class SimHarness:
                                                       plnd_enabled=sc.autopilot_precland),
                                   seed=sc.seed, start_yaw_deg=float(r.uniform(0, 360)),
                                   ground_height=self.world.height_at, field_profile=f)
+
+    def _build_sensors(self, sc: Scenario, fps: float, range_min_m: float) -> None:
+        """The rangefinder's and camera's streams and generators, and the compute charge."""
+        f = self.field
         tm = f.timing
         self.range_clock = None if tm is None else \
             StreamClock(tm.range_hz, tm.range_latency_s, tm.range_jitter_s, effect_rng(sc.seed, "timing", 3))
@@ -237,6 +121,9 @@ class SimHarness:
         self.busy_s: list[float] = []  #: the app's charged processing time per step (field compute)
         if f.compute is not None:
             self.vehicle.compute_delay = self.charged_s
+
+    def _reset_faults(self, sc: Scenario) -> None:
+        """No fault active yet; the logs and counters a trial reads."""
         self.seq = 0
         self._wanted = True
         self._range: Range | None = None
@@ -600,40 +487,3 @@ def _tilted(d: np.ndarray, rb: np.ndarray, tan_a: float, k: int) -> np.ndarray:
     side = rb[:, 0] if k % 2 == 0 else rb[:, 1]
     out = d + (1.0 if k < 2 else -1.0) * tan_a * side
     return np.asarray(out / np.linalg.norm(out), np.float64)
-
-
-class RealtimeSim:
-    """Real-time FrameSource: physics and camera on the wall clock in a background task."""
-
-    def __init__(self, harness: SimHarness) -> None:
-        self.h = harness
-        self._slot = FrameSlot()
-        self._wanted = True
-
-    def want_images(self, wanted: bool) -> None:
-        self._wanted = wanted
-
-    async def run(self) -> None:
-        period = 1.0 / self.h.fps
-        nxt = time.monotonic()
-        while True:
-            kinds = self.h.advance()
-            if "camera_stall" not in kinds and self._wanted:
-                self._slot.put(await asyncio.to_thread(self.h.render_frame))
-            nxt += period
-            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
-
-    async def next_frame(self, timeout_s: float) -> Frame | None:
-        return await self._slot.next_frame(timeout_s)
-
-
-def baseline_error(sc: Scenario, world: World, camera: CameraModel, fps: float = 15.0) -> float:
-    """Plain RTL in the same conditions: the autopilot lands on its believed home. Physics only."""
-    base = Scenario(**{**sc.__dict__, "rtl_alt_final_m": 0.0, "faults": []})
-    h = SimHarness(base, fps, world=world, camera=camera)
-    while h.vehicle.t < base.time_limit_s:
-        h.advance()
-        if h.vehicle.arm_t is not None and not h.vehicle.armed:
-            break
-    err = h.final_error()
-    return math.nan if err is None else err

@@ -21,9 +21,50 @@ from companion.app.recorder import open_file
 from companion.config import Config
 from companion.ground_commands import AbortCommand, GroundCommand, StartCommand
 from companion.landing.machine import Command
-from companion.sim.harness import RealtimeSim, Scenario, SimHarness, baseline_error
-from companion.vision.camera import calibration_hash
+from companion.ports import FrameSlot
+from companion.sim.harness import SimHarness
+from companion.sim.scenario import Scenario
+from companion.sim.world import World
+from companion.types import Frame
+from companion.vision.camera import CameraModel, calibration_hash
 from companion.vision.localizer import Localizer
+
+
+class RealtimeSim:
+    """Real-time FrameSource: physics and camera on the wall clock in a background task."""
+
+    def __init__(self, harness: SimHarness) -> None:
+        self.h = harness
+        self._slot = FrameSlot()
+        self._wanted = True
+
+    def want_images(self, wanted: bool) -> None:
+        self._wanted = wanted
+
+    async def run(self) -> None:
+        period = 1.0 / self.h.fps
+        nxt = time.monotonic()
+        while True:
+            kinds = self.h.advance()
+            if "camera_stall" not in kinds and self._wanted:
+                self._slot.put(await asyncio.to_thread(self.h.render_frame))
+            nxt += period
+            await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        return await self._slot.next_frame(timeout_s)
+
+
+def baseline_error(sc: Scenario, world: World, camera: CameraModel, fps: float = 15.0) -> float:
+    """Plain RTL in the same conditions: the autopilot lands on its believed home. Physics only."""
+    base = Scenario(**{**sc.__dict__, "rtl_alt_final_m": 0.0, "faults": []})
+    h = SimHarness(base, fps, world=world, camera=camera)
+    while h.vehicle.t < base.time_limit_s:
+        h.advance()
+        if h.vehicle.arm_t is not None and not h.vehicle.armed:
+            break
+    err = h.final_error()
+    return math.nan if err is None else err
 
 
 def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = None, realtime: bool = False,
@@ -45,108 +86,130 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
     for suffix in ("", "-wal", "-shm"):
         Path(str(store) + suffix).unlink(missing_ok=True)
     (out_dir / "frames.jsonl").unlink(missing_ok=True)
-    loc = Localizer(h.camera, cfg.vision)
-    records: list[dict[str, Any]] = []
+    flight = _Flight(sc, cfg, h, out_dir, store, realtime, ground_link, on_frame)
+    try:
+        asyncio.run(flight.fly(handle_signals))
+    except* asyncio.CancelledError:
+        pass
+    res = _result(sc, cfg, h, flight.lives, flight.interrupted, baseline, t_wall)
+    (out_dir / "landing.json").write_text(json.dumps(res | {"scenario": _scenario_dict(sc)}, indent=2))
+    if report:
+        from companion.report.landing_report import write_report
+        write_report(out_dir / "landing.png", flight.records, res, h.world)
+    return res
 
-    def hook(rec: dict[str, Any]) -> None:
+
+class _Flight:
+    """The app's lives over one scenario: started again after a kill fault (the autopilot flies on
+    alone meanwhile), with the trial's one-shot faults (abort, sigterm, command flood) fired on cue."""
+
+    def __init__(self, sc: Scenario, cfg: Config, h: SimHarness, out_dir: Path, store: Path, realtime: bool,
+                 ground_link: Any, on_frame: Callable[[dict[str, Any]], None] | None) -> None:
+        self.sc, self.cfg, self.h, self.out_dir, self.store, self.realtime = sc, cfg, h, out_dir, store, realtime
+        self.on_frame = on_frame
+        self.loc = Localizer(h.camera, cfg.vision)
+        self.records: list[dict[str, Any]] = []
+        self.src: Any = RealtimeSim(h) if realtime else h
+        self.kills = [f for f in sc.faults if f.kind in ("kill_app", "corrupt_store")]
+        self.once = [f for f in sc.faults if f.kind in ("abort", "sigterm", "command_flood")]
+        self.lives: list[App] = []
+        self.link = ground_link if ground_link is not None else (
+            FloodLink() if any(f.kind == "command_flood" for f in sc.faults) else None)
+        self.killed: dict[int, Any] = {}
+        self.fired: set[int] = set()
+        self.interrupted = False
+
+    def hook(self, rec: dict[str, Any]) -> None:
+        h = self.h
         v = h.vehicle
         rec["truth"] = [float(v.pos[0]), float(v.pos[1]), v.height_above_ground()]
         rec["sim_t"] = v.t
         h.app_state = str(rec["state"])
-        records.append(rec)
-        if on_frame is not None:
-            on_frame(rec)
+        self.records.append(rec)
+        if self.on_frame is not None:
+            self.on_frame(rec)
 
-    src: Any = RealtimeSim(h) if realtime else h
-    kills = [f for f in sc.faults if f.kind in ("kill_app", "corrupt_store")]
-    once = [f for f in sc.faults if f.kind in ("abort", "sigterm", "command_flood")]
-    lives: list[App] = []
-    link = ground_link if ground_link is not None else (
-        FloodLink() if any(f.kind == "command_flood" for f in sc.faults) else None)
-
-    def opener(path: Path, mode: str) -> IO[Any]:
+    def opener(self, path: Path, mode: str) -> IO[Any]:
         """Records on a disk that the scenario's faults fill up or make read-only."""
-        return cast(IO[Any], FaultyFile(open_file(path, mode), h))
+        return cast(IO[Any], FaultyFile(open_file(path, mode), self.h))
 
-    def make_app() -> App:
-        return App(cfg, vehicle=h.vehicle, frames=src, rangefinder=h, localizer=loc, store_path=store,
-                   calibration_hash=calibration_hash(h.camera), clock=(lambda: h.vehicle.t), record_dir=out_dir,
-                   exit_when_done=True, frame_hook=hook, max_duration_s=sc.time_limit_s, ground_link=link,
-                   record_opener=opener)
+    def make_app(self) -> App:
+        h = self.h
+        return App(self.cfg, vehicle=h.vehicle, frames=self.src, rangefinder=h, localizer=self.loc,
+                   store_path=self.store, calibration_hash=calibration_hash(h.camera), clock=(lambda: h.vehicle.t),
+                   record_dir=self.out_dir, exit_when_done=True, frame_hook=self.hook,
+                   max_duration_s=self.sc.time_limit_s, ground_link=self.link, record_opener=self.opener)
 
-    def due(f: Any, rec: dict[str, Any]) -> bool:
+    def due(self, f: Any, rec: dict[str, Any]) -> bool:
         if rec["state"] != f.state:
             return False
-        return f.below_m is None or h.vehicle.height_above_ground() <= f.below_m
+        return f.below_m is None or self.h.vehicle.height_above_ground() <= f.below_m
 
-    def watch_kill(rec: dict[str, Any]) -> None:
-        hook(rec)
-        for f in kills:
-            if id(f) in killed or not due(f, rec):
+    def watch_kill(self, rec: dict[str, Any]) -> None:
+        h, lives = self.h, self.lives
+        self.hook(rec)
+        for f in self.kills:
+            if id(f) in self.killed or not self.due(f, rec):
                 continue
-            killed[id(f)] = f
+            self.killed[id(f)] = f
             h.fault_log.append(f"{f.kind}@{h.vehicle.t:.1f}")
             lives[-1].stop()
-        for f in once:
-            if id(f) in fired or not due(f, rec):
+        for f in self.once:
+            if id(f) in self.fired or not self.due(f, rec):
                 continue
-            fired.add(id(f))
+            self.fired.add(id(f))
             h.fault_log.append(f"{f.kind}@{h.vehicle.t:.1f}")
             if f.kind == "abort":
                 lives[-1].commands.put_nowait(Command.ABORT)
             elif f.kind == "sigterm":
                 lives[-1].request_stop()
-            elif isinstance(link, FloodLink):
-                link.flood()
+            elif isinstance(self.link, FloodLink):
+                self.link.flood()
 
-    killed: dict[int, Any] = {}
-    fired: set[int] = set()
-    interrupted = False
+    def on_term(self) -> None:
+        self.interrupted = True
+        if self.lives:
+            self.lives[-1].request_stop()
 
-    def on_term() -> None:
-        nonlocal interrupted
-        interrupted = True
-        if lives:
-            lives[-1].request_stop()
-
-    async def main() -> None:
+    async def fly(self, handle_signals: bool) -> None:
+        """Run the app until it ends (or the time limit); after a kill, the down time, then a new life."""
+        h, sc = self.h, self.sc
         loop = asyncio.get_running_loop()
         if handle_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                    loop.add_signal_handler(sig, on_term)
+                    loop.add_signal_handler(sig, self.on_term)
         while True:
-            app = make_app()
-            app.frame_hook = watch_kill
-            lives.append(app)
-            n_killed = len(killed)
-            if realtime:
+            app = self.make_app()
+            app.frame_hook = self.watch_kill
+            self.lives.append(app)
+            n_killed = len(self.killed)
+            if self.realtime:
                 async with asyncio.TaskGroup() as tg:
-                    sim_task = tg.create_task(src.run())
+                    sim_task = tg.create_task(self.src.run())
                     await app.run()
                     sim_task.cancel()
             else:
                 await app.run()
-            if app.result.interrupted and not interrupted:
+            if app.result.interrupted and not self.interrupted:
                 _fly_out(h, sc)  # a stopped companion (sigterm fault): the autopilot finishes alone
                 return
-            if len(killed) == n_killed or h.vehicle.t >= sc.time_limit_s or interrupted:
+            if len(self.killed) == n_killed or h.vehicle.t >= sc.time_limit_s or self.interrupted:
                 return
-            f = list(killed.values())[-1]
+            f = list(self.killed.values())[-1]
             t_end = h.vehicle.t + f.duration_s  # the companion is down: the autopilot is on its own
             while h.vehicle.t < t_end:
                 h.advance()
             if f.kind == "corrupt_store":
-                data = bytearray(store.read_bytes())
+                data = bytearray(self.store.read_bytes())
                 mid = len(data) // 2
                 data[mid:mid + 4096] = bytes(4096)
-                store.write_bytes(bytes(data))
+                self.store.write_bytes(bytes(data))
 
-    try:
-        asyncio.run(main())
-    except* asyncio.CancelledError:
-        pass
 
+def _result(sc: Scenario, cfg: Config, h: SimHarness, lives: list[App], interrupted: bool, baseline: bool,
+            t_wall: float) -> dict[str, Any]:
+    """What landing.json says of one flight (the baseline flown now, unless interrupted or not asked)."""
     states = ["IDLE"]
     for a in lives:
         states += a.result.states
@@ -185,10 +248,6 @@ def run_trial(sc: Scenario, cfg: Config | None = None, out_dir: Path | None = No
         "interrupted": interrupted,
         "landing_mode": cfg.landing.mode, "landing_targets": h.vehicle.landing_targets,
     }
-    (out_dir / "landing.json").write_text(json.dumps(res | {"scenario": _scenario_dict(sc)}, indent=2))
-    if report:
-        from companion.report.landing_report import write_report
-        write_report(out_dir / "landing.png", records, res, h.world)
     return res
 
 
