@@ -42,6 +42,15 @@ CRUISE_SPEEDUP = 5.0
 NOMINAL = ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M", "FINAL_DESCENT", "LANDED"]
 PRECISION_LIMIT_M = 0.3
 GUID_TIMEOUT_S = 3.0  # copter.parm
+#: no EKF drift (a short ramp to nothing), the default wind: for tests of what the app does, not of how
+#: precisely it lands
+CALM = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
+
+
+async def calm_rig(sitl: Callable[..., SitlProcess], workdir: Path, **params: float) -> Rig:
+    """ArduPilot SITL in CALM weather (plus `params`), at the landing tests' camera and cruise speeds."""
+    return await Rig.start(sitl, workdir, {**CALM.params(), **params}, vision_speedup=VISION_SPEEDUP,
+                           cruise_speedup=CRUISE_SPEEDUP)
 
 
 async def start_with_mission(rig: Rig) -> Life:
@@ -69,9 +78,17 @@ async def fly_to_landing(rig: Rig, life: Life, weather: Weather | None) -> None:
     await rig.until(lambda: life.state not in ("IDLE", "ASCEND_RECORD"), 300, "the teach finished (PASSIVE)")
     assert life.states == ["IDLE", "ASCEND_RECORD", "PASSIVE"]
     assert rig.mission_seq() < RTL_SEQ
-    await rig.cruise_then_return(weather or Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5), 120)
+    await rig.cruise_then_return(weather or CALM, 120)
     await rig.until(lambda: life.state not in ("PASSIVE",), 120, "the companion took over after RTL")
     assert life.states[:4] == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN"], life.states
+
+
+async def descending_in_calm(rig: Rig, height_m: float) -> Life:
+    """Companion started, the mission flown in CALM weather, the app descending below height_m."""
+    life = await start_with_mission(rig)
+    await fly_to_landing(rig, life, CALM)
+    await descending_below(rig, life, height_m, 120)
+    return life
 
 
 async def descending_below(rig: Rig, life: Life, height_m: float, timeout_s: float) -> None:
@@ -197,13 +214,9 @@ async def test_precision_landing_beats_plain_rtl_with_drift_and_wind(sitl: Calla
 async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[..., SitlProcess],
                                                              tmp_path: Path) -> None:
     t_wall = time.monotonic()
-    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
-    rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
-                          cruise_speedup=CRUISE_SPEEDUP)
+    rig = await calm_rig(sitl, tmp_path)
     try:
-        life = await start_with_mission(rig)
-        await fly_to_landing(rig, life, weather)
-        await descending_below(rig, life, 5.0, 120)
+        life = await descending_in_calm(rig, 5.0)
         sent_earlier = life.vehicle.stats.setpoints_sent
         await rig.sim_sleep(0.5)
         sent_before = life.vehicle.stats.setpoints_sent
@@ -244,13 +257,9 @@ async def test_pilot_mode_change_mid_descent_releases_control(sitl: Callable[...
 async def test_killed_companion_guided_timeout_then_restart_resumes(sitl: Callable[..., SitlProcess],
                                                                    tmp_path: Path) -> None:
     t_wall = time.monotonic()
-    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
-    rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
-                          cruise_speedup=CRUISE_SPEEDUP)
+    rig = await calm_rig(sitl, tmp_path)
     try:
-        first = await start_with_mission(rig)
-        await fly_to_landing(rig, first, weather)
-        await descending_below(rig, first, 4.5, 120)
+        first = await descending_in_calm(rig, 4.5)
         h_kill = rig.true_height()
         t_kill = rig.sim_time()
         await rig.kill(first)
@@ -351,14 +360,10 @@ async def test_sigterm_mid_descent_hands_off_land(sitl: Callable[..., SitlProces
     import os
     import signal
 
-    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
-    rig = await Rig.start(sitl, tmp_path, weather.params(), vision_speedup=VISION_SPEEDUP,
-                          cruise_speedup=CRUISE_SPEEDUP)
+    rig = await calm_rig(sitl, tmp_path)
     loop = asyncio.get_running_loop()
     try:
-        life = await start_with_mission(rig)
-        await fly_to_landing(rig, life, weather)
-        await descending_below(rig, life, 5.0, 120)
+        life = await descending_in_calm(rig, 5.0)
         loop.add_signal_handler(signal.SIGTERM, life.app.request_stop)
         os.kill(os.getpid(), signal.SIGTERM)
         await rig.until(lambda: life.task.done(), 30, "the app ended after SIGTERM")
@@ -380,12 +385,10 @@ async def test_short_range_rangefinder_teach_ends_and_lands(sitl: Callable[..., 
                                                             range_max_m: float) -> None:
     """A rangefinder that tops out below the top keyframe (VL53L1X 4 m; ArduCopter's default 7 m): above
     its reach the teach and the landing use the EKF-held height; the teach ends and the landing lands."""
-    weather = Weather(drift_north_m=0.0, drift_east_m=0.0, drift_ramp_s=0.5)
-    rig = await Rig.start(sitl, tmp_path, {**weather.params(), "RNGFND1_MAX": range_max_m},
-                          vision_speedup=VISION_SPEEDUP, cruise_speedup=CRUISE_SPEEDUP)
+    rig = await calm_rig(sitl, tmp_path, RNGFND1_MAX=range_max_m)
     try:
         life = await start_with_mission(rig)
-        await fly_to_landing(rig, life, weather)
+        await fly_to_landing(rig, life, CALM)
         await rig.finish(life, 300)
         await rig.until(lambda: not rig.gcs.armed, 60, "disarmed after touchdown")
         err = rig.true_error()

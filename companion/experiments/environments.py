@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.experiments.data import ENVIRONMENTS, THESIS_STATE_ESTIMATE, Environment, data_dir, texture
+from companion.experiments.plots import figure
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, share, std
 from companion.sim.scenario import Scenario
 
@@ -100,60 +101,46 @@ def final_descent_s(r: dict[str, Any]) -> float | None:
 
 
 def _plot_bars(summary: dict[str, Any], path: Path) -> Path:
-    import matplotlib
+    with figure(path, figsize=(9, 4.5)) as ax:
+        x = range(len(ENVIRONMENTS))
+        w = 0.2
+        s = summary["environments"]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        def bar(off: float, vals: list[float], errs: list[float], label: str, color: str) -> None:
+            ax.bar([i + off for i in x], vals, w, yerr=errs, capsize=3, label=label, color=color)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    x = range(len(ENVIRONMENTS))
-    w = 0.2
-    s = summary["environments"]
-
-    def bar(off: float, vals: list[float], errs: list[float], label: str, color: str) -> None:
-        ax.bar([i + off for i in x], vals, w, yerr=errs, capsize=3, label=label, color=color)
-
-    bar(-1.5 * w, [100 * s[e.key]["mean_m"] for e in ENVIRONMENTS], [100 * s[e.key]["std_m"] for e in ENVIRONMENTS],
-        "ours: precision landing", "tab:blue")
-    bar(-0.5 * w, [e.thesis_mean_cm for e in ENVIRONMENTS], [e.thesis_std_cm for e in ENVIRONMENTS],
-        "thesis: precision landing", "tab:cyan")
-    bar(0.5 * w, [100 * s[e.key]["baseline_mean_m"] for e in ENVIRONMENTS],
-        [100 * s[e.key]["baseline_std_m"] for e in ENVIRONMENTS], "ours: plain RTL (same conditions)", "tab:red")
-    se = [THESIS_STATE_ESTIMATE.get(e.key) for e in ENVIRONMENTS]
-    bar(1.5 * w, [v[1] if v else 0.0 for v in se], [v[2] if v else 0.0 for v in se], "thesis: state estimate",
-        "salmon")
-    ax.set_xticks(list(x), [f"{e.thesis_name}\n{e.wind_m_s:g}/{e.gust_m_s:g} m/s" for e in ENVIRONMENTS])
-    ax.set_ylabel("landing error (cm)")
-    ax.set_yscale("symlog", linthresh=10)
-    ax.legend(fontsize=8)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        bar(-1.5 * w, [100 * s[e.key]["mean_m"] for e in ENVIRONMENTS], [100 * s[e.key]["std_m"] for e in ENVIRONMENTS],
+            "ours: precision landing", "tab:blue")
+        bar(-0.5 * w, [e.thesis_mean_cm for e in ENVIRONMENTS], [e.thesis_std_cm for e in ENVIRONMENTS],
+            "thesis: precision landing", "tab:cyan")
+        bar(0.5 * w, [100 * s[e.key]["baseline_mean_m"] for e in ENVIRONMENTS],
+            [100 * s[e.key]["baseline_std_m"] for e in ENVIRONMENTS], "ours: plain RTL (same conditions)", "tab:red")
+        se = [THESIS_STATE_ESTIMATE.get(e.key) for e in ENVIRONMENTS]
+        bar(1.5 * w, [v[1] if v else 0.0 for v in se], [v[2] if v else 0.0 for v in se], "thesis: state estimate",
+            "salmon")
+        ax.set_xticks(list(x), [f"{e.thesis_name}\n{e.wind_m_s:g}/{e.gust_m_s:g} m/s" for e in ENVIRONMENTS])
+        ax.set_ylabel("landing error (cm)")
+        ax.set_yscale("symlog", linthresh=10)
+        ax.legend(fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
     return path
 
 
 def _plot_scatter(groups: dict[str, list[dict[str, Any]]], path: Path) -> Path:
-    import matplotlib
+    with figure(path, 1, len(ENVIRONMENTS), figsize=(3.2 * len(ENVIRONMENTS), 3.4), sharex=True,
+                sharey=True) as axs:
+        from matplotlib.patches import Circle
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axs = plt.subplots(1, len(ENVIRONMENTS), figsize=(3.2 * len(ENVIRONMENTS), 3.4), sharex=True, sharey=True)
-    for ax, env in zip(axs, ENVIRONMENTS, strict=True):
-        for r in groups.get(env.key, []):
-            td, o = r.get("touchdown"), r.get("takeoff")
-            if td and o:
-                ax.plot(100 * (td[1] - o[1]), 100 * (td[0] - o[0]), "b.", ms=8)
-        circle = plt.Circle((0, 0), 10, fill=False, ls="--", color="0.5")
-        ax.add_patch(circle)
-        ax.plot(0, 0, "k+", ms=10)
-        ax.set(title=f"{env.thesis_name} ({fmt(100 * mean(errors(groups.get(env.key, []))), 1)} cm)",
-               xlabel="east (cm)", aspect="equal")
-        ax.grid(alpha=0.3)
-    axs[0].set_ylabel("north (cm)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        for ax, env in zip(axs, ENVIRONMENTS, strict=True):
+            for r in groups.get(env.key, []):
+                td, o = r.get("touchdown"), r.get("takeoff")
+                if td and o:
+                    ax.plot(100 * (td[1] - o[1]), 100 * (td[0] - o[0]), "b.", ms=8)
+            circle = Circle((0, 0), 10, fill=False, ls="--", color="0.5")
+            ax.add_patch(circle)
+            ax.plot(0, 0, "k+", ms=10)
+            ax.set(title=f"{env.thesis_name} ({fmt(100 * mean(errors(groups.get(env.key, []))), 1)} cm)",
+                   xlabel="east (cm)", aspect="equal")
+            ax.grid(alpha=0.3)
+        axs[0].set_ylabel("north (cm)")
     return path

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from companion.experiments.data import FT, VAN, climb_bearing, lawn_world
+from companion.experiments.plots import figure
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, median, share
 from companion.experiments.scene_change import van_setup
 from companion.sim.scenario import Fault, Scenario
@@ -242,37 +243,28 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
 
 
 def _plot(groups: dict[str, list[dict[str, Any]]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 2]})
-    pos, labels, data, nofix = [], [], [], []
-    for c, case in enumerate(CASES):
-        for a, arm in enumerate(ARMS):
-            rs = groups.get(f"{case}/{arm}", [])
-            pos.append(3 * c + a + 1)
-            labels.append(f"{case.replace('-', chr(10))}\n({arm})")
-            data.append([100 * x for x in errors(rs)])
-            nofix.append(_nofix_pct(rs))
-    ax.boxplot([d if d else [math.nan] for d in data], positions=pos, widths=0.6)
-    for p, d in zip(pos, data, strict=True):
-        ax.plot([p] * len(d), d, "k.", ms=5, alpha=0.6)
-    ax.set_xticks(pos, labels, fontsize=7)
-    ax.set_yscale("symlog", linthresh=10)
-    ax.set_ylim(bottom=0)
-    ax.set_ylabel("landing error (cm)")
-    ax.set_title("landing error, mitigation on vs off (same seeds)", fontsize=10)
-    ax.grid(axis="y", alpha=0.3)
-    colors = ["tab:blue" if i % 2 == 0 else "tab:orange" for i in range(len(pos))]
-    bx.bar(pos, [v if math.isfinite(v) else 0.0 for v in nofix], color=colors)
-    bx.set_xticks(pos, labels, fontsize=6)
-    bx.set_ylabel("landing frames without a fix (%)")
-    bx.set_title("vision failures during the landing", fontsize=10)
-    bx.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, 1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 2]}) as (ax, bx):
+        pos, labels, data, nofix = [], [], [], []
+        for c, case in enumerate(CASES):
+            for a, arm in enumerate(ARMS):
+                rs = groups.get(f"{case}/{arm}", [])
+                pos.append(3 * c + a + 1)
+                labels.append(f"{case.replace('-', chr(10))}\n({arm})")
+                data.append([100 * x for x in errors(rs)])
+                nofix.append(_nofix_pct(rs))
+        ax.boxplot([d if d else [math.nan] for d in data], positions=pos, widths=0.6)
+        for p, d in zip(pos, data, strict=True):
+            ax.plot([p] * len(d), d, "k.", ms=5, alpha=0.6)
+        ax.set_xticks(pos, labels, fontsize=7)
+        ax.set_yscale("symlog", linthresh=10)
+        ax.set_ylim(bottom=0)
+        ax.set_ylabel("landing error (cm)")
+        ax.set_title("landing error, mitigation on vs off (same seeds)", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+        colors = ["tab:blue" if i % 2 == 0 else "tab:orange" for i in range(len(pos))]
+        bx.bar(pos, [v if math.isfinite(v) else 0.0 for v in nofix], color=colors)
+        bx.set_xticks(pos, labels, fontsize=6)
+        bx.set_ylabel("landing frames without a fix (%)")
+        bx.set_title("vision failures during the landing", fontsize=10)
+        bx.grid(axis="y", alpha=0.3)
     return path

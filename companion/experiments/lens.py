@@ -32,6 +32,7 @@ import numpy as np
 from companion.config import VisionConfig
 from companion.experiments import environments
 from companion.experiments.data import ENVIRONMENTS, data_dir
+from companion.experiments.plots import figure
 from companion.experiments.runner import LANDING_STATES, Report, TrialSpec, by_group, fmt
 from companion.geometry import rot_2d
 from companion.sim.render import Renderer
@@ -304,55 +305,38 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
 
 
 def _plot_bars(rows: list[list[Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    x = np.arange(len(rows))
-    ax.bar(x - 0.18, [r[3] for r in rows], 0.36, label="fisheye", color="tab:blue")
-    ax.bar(x + 0.18, [r[4] for r in rows], 0.36, label="pinhole", color="tab:orange")
-    for i, r in enumerate(rows):
-        for off, v in ((-0.18, r[3]), (0.18, r[4])):
-            if math.isfinite(v):
-                ax.text(i + off, v, fmt(v, 1), ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(x, [r[0] for r in rows])
-    ax.set_ylabel("failed localisations during landing (%)")
-    ax.legend()
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, figsize=(7, 4)) as ax:
+        x = np.arange(len(rows))
+        ax.bar(x - 0.18, [r[3] for r in rows], 0.36, label="fisheye", color="tab:blue")
+        ax.bar(x + 0.18, [r[4] for r in rows], 0.36, label="pinhole", color="tab:orange")
+        for i, r in enumerate(rows):
+            for off, v in ((-0.18, r[3]), (0.18, r[4])):
+                if math.isfinite(v):
+                    ax.text(i + off, v, fmt(v, 1), ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x, [r[0] for r in rows])
+        ax.set_ylabel("failed localisations during landing (%)")
+        ax.legend()
+        ax.grid(axis="y", alpha=0.3)
     return path
 
 
 def _plot_height(seen: list[dict[str, Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    labels = [f"{a:g}–{b:g}" for a, b in itertools.pairwise(HEIGHT_BINS)]
-    x = np.arange(len(labels))
-    for off, lens, color in ((-0.18, "fisheye", "tab:blue"), (0.18, "pinhole", "tab:orange")):
-        tot = np.zeros(len(labels))
-        bad = np.zeros(len(labels))
-        for r in seen:
-            for h, ok in r["lens"][lens]["per_frame"]:
-                b = int(np.clip(np.searchsorted(HEIGHT_BINS, h, side="right") - 1, 0, len(labels) - 1))
-                tot[b] += 1
-                bad[b] += not ok
-        pct = np.where(tot > 0, 100 * bad / np.maximum(tot, 1), np.nan)
-        ax.bar(x + off, pct, 0.36, label=lens, color=color)
-    ax.set_xticks(x, labels)
-    ax.set(xlabel="height above ground (m)", ylabel="failed localisations (%)",
-           title="failed localisations by height, all environments")
-    ax.legend()
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, figsize=(7, 4)) as ax:
+        labels = [f"{a:g}–{b:g}" for a, b in itertools.pairwise(HEIGHT_BINS)]
+        x = np.arange(len(labels))
+        for off, lens, color in ((-0.18, "fisheye", "tab:blue"), (0.18, "pinhole", "tab:orange")):
+            tot = np.zeros(len(labels))
+            bad = np.zeros(len(labels))
+            for r in seen:
+                for h, ok in r["lens"][lens]["per_frame"]:
+                    b = int(np.clip(np.searchsorted(HEIGHT_BINS, h, side="right") - 1, 0, len(labels) - 1))
+                    tot[b] += 1
+                    bad[b] += not ok
+            pct = np.where(tot > 0, 100 * bad / np.maximum(tot, 1), np.nan)
+            ax.bar(x + off, pct, 0.36, label=lens, color=color)
+        ax.set_xticks(x, labels)
+        ax.set(xlabel="height above ground (m)", ylabel="failed localisations (%)",
+               title="failed localisations by height, all environments")
+        ax.legend()
+        ax.grid(axis="y", alpha=0.3)
     return path

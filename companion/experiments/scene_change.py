@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from companion.experiments.data import FT, climb_bearing, lawn_world, van_centre
+from companion.experiments.plots import figure
 from companion.experiments.runner import Report, TrialSpec, by_group, errors, fmt, mean, median, share
 from companion.sim.scenario import Fault, Scenario
 
@@ -112,23 +113,14 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
 
 
 def _plot(groups: dict[str, list[dict[str, Any]]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    data = [[100 * x for x in errors(groups.get(k, []))] for k in CASES]
-    ax.boxplot([d if d else [math.nan] for d in data], showfliers=True)
-    ax.set_xticks(range(1, len(CASES) + 1), [f"{k}\n{a:g} → {b:g} ft" for k, (a, b) in CASES.items()])
-    for i, d in enumerate(data, 1):
-        ax.plot(np.full(len(d), i) + np.linspace(-0.08, 0.08, len(d)) if d else [], d, "k.", ms=5, alpha=0.6)
-    ax.axhline(100 * WITHIN_M, color="0.5", ls="--", lw=0.8)
-    ax.set_ylabel("landing error (cm)")
-    ax.set_title("landing error after the van moved")
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, figsize=(6.5, 4)) as ax:
+        data = [[100 * x for x in errors(groups.get(k, []))] for k in CASES]
+        ax.boxplot([d if d else [math.nan] for d in data], showfliers=True)
+        ax.set_xticks(range(1, len(CASES) + 1), [f"{k}\n{a:g} → {b:g} ft" for k, (a, b) in CASES.items()])
+        for i, d in enumerate(data, 1):
+            ax.plot(np.full(len(d), i) + np.linspace(-0.08, 0.08, len(d)) if d else [], d, "k.", ms=5, alpha=0.6)
+        ax.axhline(100 * WITHIN_M, color="0.5", ls="--", lw=0.8)
+        ax.set_ylabel("landing error (cm)")
+        ax.set_title("landing error after the van moved")
+        ax.grid(axis="y", alpha=0.3)
     return path

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.experiments.data import packaged_texture
+from companion.experiments.plots import figure
 from companion.experiments.runner import Report, TrialSpec, errors, fmt, mean, std
 from companion.sim.scenario import Scenario
 
@@ -92,33 +93,24 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
 
 
 def _plot(results: list[dict[str, Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4.2))
-    for r in results:
-        o = r.get("takeoff")
-        tr = r.get("track") or {}
-        top, start, fin = _ne(tr.get("top"), o), _ne(tr.get("start"), o), _ne(r.get("touchdown"), o)
-        if top and start:
-            ax[0].plot([0, top[1]], [0, top[0]], color="0.7", lw=0.8)
-            ax[0].plot([top[1], start[1]], [top[0], start[0]], "b--", lw=0.8)
-            ax[0].plot(start[1], start[0], "b^", ms=5)
-        if fin:
-            ax[0].plot(fin[1], fin[0], "r.", ms=8)
-            ax[1].plot(100 * fin[1], 100 * fin[0], "r.", ms=9)
-    for row in THESIS_ROWS:
-        ax[1].plot(100 * row[7], 100 * row[6], "kx", ms=7)
-    ax[0].plot(0, 0, "k+", ms=12)
-    ax[0].set(xlabel="east (m)", ylabel="north (m)", title="climb to the last keyframe (grey), landing start (▲), touchdown (•)",
-              aspect="equal")
-    ax[1].plot(0, 0, "k+", ms=12)
-    ax[1].set(xlabel="east (cm)", ylabel="north (cm)", title="touchdown: ours (•) vs thesis AirSim (×)", aspect="equal")
-    ax[1].grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with figure(path, 1, 2, figsize=(10, 4.2)) as ax:
+        for r in results:
+            o = r.get("takeoff")
+            tr = r.get("track") or {}
+            top, start, fin = _ne(tr.get("top"), o), _ne(tr.get("start"), o), _ne(r.get("touchdown"), o)
+            if top and start:
+                ax[0].plot([0, top[1]], [0, top[0]], color="0.7", lw=0.8)
+                ax[0].plot([top[1], start[1]], [top[0], start[0]], "b--", lw=0.8)
+                ax[0].plot(start[1], start[0], "b^", ms=5)
+            if fin:
+                ax[0].plot(fin[1], fin[0], "r.", ms=8)
+                ax[1].plot(100 * fin[1], 100 * fin[0], "r.", ms=9)
+        for row in THESIS_ROWS:
+            ax[1].plot(100 * row[7], 100 * row[6], "kx", ms=7)
+        ax[0].plot(0, 0, "k+", ms=12)
+        ax[0].set(xlabel="east (m)", ylabel="north (m)", title="climb to the last keyframe (grey), landing start (▲), touchdown (•)",
+                  aspect="equal")
+        ax[1].plot(0, 0, "k+", ms=12)
+        ax[1].set(xlabel="east (cm)", ylabel="north (cm)", title="touchdown: ours (•) vs thesis AirSim (×)", aspect="equal")
+        ax[1].grid(alpha=0.3)
     return path

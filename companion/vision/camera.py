@@ -216,7 +216,18 @@ class OcamModel(_Base):
         return uv, ok
 
 
-class KannalaBrandtModel(_Base):
+class _FocalModel(_Base):
+    """A model with focal lengths and a principal point (px): fx and fy must be positive."""
+
+    def __init__(self, name: str, width: int, height: int, params: dict[str, Any]) -> None:
+        super().__init__(name, width, height, params)
+        fx, fy = params["fx"], params["fy"]
+        if fx <= 0 or fy <= 0:
+            raise CalibrationError(f"{name}: fields 'fx' and 'fy' must be positive")
+        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(params["cx"]), float(params["cy"])
+
+
+class KannalaBrandtModel(_FocalModel):
     """OpenCV fisheye (Kannala–Brandt): θd = θ(1 + k1θ² + k2θ⁴ + k3θ⁶ + k4θ⁸), pixel = f·θd·(x, y)/r + c.
 
     Unlike cv2.fisheye it uses θ = atan2(r, z), so rays beyond 90° (a 185° lens) are handled.
@@ -228,11 +239,8 @@ class KannalaBrandtModel(_Base):
                  k1: float, k2: float, k3: float, k4: float, max_fov_deg: float) -> None:
         super().__init__(name, width, height, dict(fx=fx, fy=fy, cx=cx, cy=cy, k1=k1, k2=k2, k3=k3, k4=k4,
                                                    max_fov_deg=max_fov_deg))
-        if fx <= 0 or fy <= 0:
-            raise CalibrationError(f"{name}: fields 'fx' and 'fy' must be positive")
         if not 0.0 < max_fov_deg < 360.0:
             raise CalibrationError(f"{name}: field 'max_fov_deg' must be in (0, 360)")
-        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
         self.k = np.array([k1, k2, k3, k4], dtype=np.float64)
         self.theta_max = math.radians(max_fov_deg) / 2.0
         th = np.linspace(0.0, self.theta_max, 5001)
@@ -281,7 +289,7 @@ class KannalaBrandtModel(_Base):
         return ray, inside & self._in_image(uv)
 
 
-class PinholeModel(_Base):
+class PinholeModel(_FocalModel):
     """Pinhole with radial-tangential distortion (OpenCV's k1, k2, p1, p2, k3)."""
 
     kind = "pinhole"
@@ -290,9 +298,6 @@ class PinholeModel(_Base):
                  k1: float, k2: float, p1: float, p2: float, k3: float) -> None:
         super().__init__(name, width, height, dict(fx=fx, fy=fy, cx=cx, cy=cy, k1=k1, k2=k2, p1=p1, p2=p2,
                                                    k3=k3))
-        if fx <= 0 or fy <= 0:
-            raise CalibrationError(f"{name}: fields 'fx' and 'fy' must be positive")
-        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
         self.k1, self.k2, self.p1, self.p2, self.k3 = float(k1), float(k2), float(p1), float(p2), float(k3)
         # radius (normalised, undistorted) up to which the radial map r -> r*L(r) keeps increasing
         corner = math.hypot(max(cx, width - cx) / fx, max(cy, height - cy) / fy)
