@@ -5,12 +5,16 @@ mission items, the EKF's errors as processes in time, and ArduCopter's GUIDED ve
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.sim.field import Estimator, GaussMarkov
+from companion.sim.field import Estimator, FieldProfile, GaussMarkov
+from companion.sim.wind import FieldWind, Wind
+from companion.types import FlightMode
 
 F64 = NDArray[np.float64]
 G = 9.80665
@@ -67,6 +71,18 @@ class MissionItem:
     height_m: float = 0.0
     speed_m_s: float = 1.0
     rtl: bool = False
+
+
+@dataclass
+class Truth:
+    t: float
+    position: F64  # NED, camera centre
+    velocity: F64
+    roll: float
+    pitch: float
+    yaw: float
+    rates: F64  # p, q, r (rad/s)
+    in_air: bool
 
 
 class EkfErrors:
@@ -177,3 +193,54 @@ class GuidedVelocityControl:
         self._d = self._d + alpha * ((self._err - prev) / dt - self._d)
         self._i = _limit(self._i + p.psc_vel_i * self._err * dt, p.accel_max_m_s2)
         return self.des_acc + p.psc_vel_p * self._err + self._i + p.psc_vel_d * self._d
+
+
+class Airframe(Protocol):
+    """What the flight modes (companion.sim.modes) and the step physics (companion.sim.physics) read and
+    write of the simulated vehicle: SimVehicle is one. Named here so that neither needs the vehicle's
+    module (which calls them)."""
+
+    p: VehicleParams
+    field: FieldProfile
+    wind: Wind | FieldWind
+    recirc: GaussMarkov | None
+    guided: GuidedVelocityControl
+    ground_height: Callable[[float, float], float]
+    t: float
+    pos: F64
+    vel: F64
+    roll: float
+    pitch: float
+    yaw: float
+    rates: F64
+    in_air: bool
+    armed: bool
+    mode: FlightMode
+    touchdown: Truth | None
+    home_est: F64 | None
+    hold_target: F64 | None
+    mission: list[MissionItem]
+    mission_index: int
+    rtl_phase: str
+    cmd_vel: F64
+    cmd_yaw_rate: float
+    guided_t: float
+    vel_int: F64
+    _att_target: F64
+    _ground_since: float | None
+    _leg: tuple[int, float] | None
+    _plnd: tuple[float, F64] | None
+
+    def est_position(self) -> F64: ...
+
+    def est_velocity(self) -> F64: ...
+
+    def height_above_ground(self) -> float: ...
+
+    def reported_in_air(self) -> bool: ...
+
+    def truth(self) -> Truth: ...
+
+    def set_mode(self, mode: FlightMode) -> None: ...
+
+    def _disarm(self) -> None: ...

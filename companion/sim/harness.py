@@ -28,6 +28,7 @@ import numpy as np
 
 from companion.errors import SensorError
 from companion.geometry import r_world_body
+from companion.sim.autopilot import MissionItem, VehicleParams
 from companion.sim.field import FieldProfile, LensCamera, StreamClock, effect_rng, euler_zyx
 from companion.sim.render import Renderer
 from companion.sim.scenario import (
@@ -43,7 +44,7 @@ from companion.sim.scenario import (
     takeoff_path,
     vegetated,
 )
-from companion.sim.vehicle import MissionItem, SimVehicle, VehicleParams
+from companion.sim.vehicle import SimVehicle
 from companion.sim.wind import FieldWind, GpsDrift, Wind
 from companion.sim.world import World
 from companion.types import FlightMode, Frame, Range

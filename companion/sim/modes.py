@@ -9,18 +9,14 @@ These read and advance the vehicle's mode state (mission index, RTL phase, the m
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from companion.sim.autopilot import F64, MissionItem
+from companion.sim.autopilot import F64, Airframe, MissionItem
 from companion.types import FlightMode
 
-if TYPE_CHECKING:
-    from companion.sim.vehicle import SimVehicle
 
-
-def goto(v: SimVehicle, target: F64, speed: float, speed_up: float | None = None) -> F64:
+def goto(v: Airframe, target: F64, speed: float, speed_up: float | None = None) -> F64:
     """Velocity command toward `target` (NED, estimate frame), speed-limited with a slow-down."""
     err = target - v.est_position()
     vh = err[:2] * v.p.pos_kp
@@ -31,7 +27,7 @@ def goto(v: SimVehicle, target: F64, speed: float, speed_up: float | None = None
     return np.array([vh[0], vh[1], vz])
 
 
-def mode_command(v: SimVehicle) -> F64:
+def mode_command(v: Airframe) -> F64:
     """The velocity command of the vehicle's current mode (may switch AUTO -> RTL -> LAND on the way)."""
     p = v.p
     assert v.home_est is not None or not v.armed
@@ -58,7 +54,7 @@ def mode_command(v: SimVehicle) -> F64:
     return goto(v, tgt, p.wpnav_speed_m_s)
 
 
-def _auto(v: SimVehicle, it: MissionItem, home: F64) -> F64:
+def _auto(v: Airframe, it: MissionItem, home: F64) -> F64:
     """AUTO: fly to the current item (noting its leg's bearing for WP_YAW_BEHAVIOR), then the next."""
     tgt = home + np.array([it.north, it.east, -it.height_m])
     if v._leg is None or v._leg[0] != v.mission_index:
@@ -71,7 +67,7 @@ def _auto(v: SimVehicle, it: MissionItem, home: F64) -> F64:
     return goto(v, tgt, it.speed_m_s, min(it.speed_m_s, v.p.wpnav_speed_up_m_s))
 
 
-def _rtl(v: SimVehicle, home: F64) -> F64 | None:
+def _rtl(v: Airframe, home: F64) -> F64 | None:
     """RTL by phase: climb to RTL_ALT, return over home, descend to RTL_ALT_FINAL (or LAND when it is
     0). None in a phase RTL does not know (the vehicle then holds)."""
     p = v.p
@@ -97,7 +93,7 @@ def _rtl(v: SimVehicle, home: F64) -> F64 | None:
     return None
 
 
-def _land(v: SimVehicle) -> F64:
+def _land(v: Airframe) -> F64:
     """LAND: descend at LAND_SPEED over the hold point, or over a fresh LANDING_TARGET (precision landing)."""
     p = v.p
     tgt = v.hold_target if v.hold_target is not None else v.est_position()

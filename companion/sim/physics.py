@@ -6,20 +6,16 @@ fixed order (each random process draws from its own generator, in that order).""
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion.geometry import r_world_body, wrap_pi
-from companion.sim.autopilot import F64, G
+from companion.sim.autopilot import F64, Airframe, G
 from companion.sim.wind import FieldWind
 from companion.types import FlightMode
 
-if TYPE_CHECKING:
-    from companion.sim.vehicle import SimVehicle
 
-
-def attitude_step(veh: SimVehicle, cmd: F64, dt: float) -> None:
+def attitude_step(veh: Airframe, cmd: F64, dt: float) -> None:
     """Velocity loop -> acceleration command -> roll/pitch (with their lag) and yaw, for one step."""
     p = veh.p
     # horizontal velocity loop on the estimate (the EKF velocity: the truth in the ideal world)
@@ -63,7 +59,7 @@ def attitude_step(veh: SimVehicle, cmd: F64, dt: float) -> None:
     veh.roll, veh.pitch, veh.yaw = new_roll, new_pitch, new_yaw
 
 
-def translate(veh: SimVehicle, cmd: F64, dt: float) -> None:
+def translate(veh: Airframe, cmd: F64, dt: float) -> None:
     """The acceleration the tilt produces, drag against the air, ground effect; then position and
     the ground contact."""
     p = veh.p
@@ -98,12 +94,12 @@ def translate(veh: SimVehicle, cmd: F64, dt: float) -> None:
         veh.touchdown = None
 
 
-def rotor_height(veh: SimVehicle) -> float:
+def rotor_height(veh: Airframe) -> float:
     ge = veh.field.ground_effect
     return veh.height_above_ground() + (ge.rotor_above_camera_m if ge is not None else 0.0)
 
 
-def air(veh: SimVehicle, dt: float) -> F64:
+def air(veh: Airframe, dt: float) -> F64:
     """Air velocity (NE) at the vehicle; the field wind is advanced by dt at the vehicle's height."""
     if isinstance(veh.wind, FieldWind):
         rel = float(np.hypot(*(veh.vel[:2] - veh.wind.velocity())))
@@ -111,7 +107,7 @@ def air(veh: SimVehicle, dt: float) -> F64:
     return veh.wind.velocity(veh.t)
 
 
-def on_gear(veh: SimVehicle, dt: float) -> None:
+def on_gear(veh: Airframe, dt: float) -> None:
     """Standing on the landing gear after a touchdown: the thrust winds down toward idle, the legs
     carry the rest of the weight, and Coulomb friction holds the vehicle against the wind's drag
     (or lets it slide). LAND disarms once the land detector has fired."""

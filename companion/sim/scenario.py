@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from companion.sim.autopilot import MissionItem
 from companion.sim.field import PROFILES
 from companion.sim.render import SensorEffects
-from companion.sim.vehicle import MissionItem
 from companion.sim.world import World
 
 #: fault kinds handled by SimHarness._scene_faults (they change the world or the airframe's attitude)

@@ -36,7 +36,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.errors import VehicleError
-from companion.sim.autopilot import F64, EkfErrors, GuidedVelocityControl, MissionItem, VehicleParams
+from companion.sim.autopilot import (
+    F64,
+    EkfErrors,
+    GuidedVelocityControl,
+    MissionItem,
+    Truth,
+    VehicleParams,
+)
 from companion.sim.field import FieldProfile, GaussMarkov, StreamClock, effect_rng
 from companion.sim.modes import mode_command
 from companion.sim.physics import attitude_step, ground_effect_gain, on_gear, translate  # noqa: F401 (re-exported)
@@ -45,18 +52,6 @@ from companion.types import Attitude, FlightMode, LandingTarget, Ned, Severity, 
 
 #: a land detector that missed the touchdown still fires this long after it in LAND (throttle at minimum)
 LAND_DETECT_S = 2.0
-
-
-@dataclass
-class Truth:
-    t: float
-    position: F64  # NED, camera centre
-    velocity: F64
-    roll: float
-    pitch: float
-    yaw: float
-    rates: F64  # p, q, r (rad/s)
-    in_air: bool
 
 
 @dataclass
