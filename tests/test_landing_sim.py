@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 from mqtt_broker import MOSQUITTO, Broker
 
-from companion.cli_replay import replay
 from companion.config import MqttConfig
 from companion.io.mqtt import GroundLink
-from companion.sim.harness import Fault, Scenario
+from companion.report.replay import replay
+from companion.sim.scenario import Fault, Scenario
 from companion.sim.trial import run_trial
 
 pytestmark = pytest.mark.slow
