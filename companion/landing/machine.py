@@ -9,9 +9,7 @@ TRANSITIONS maps (state, event) to the next state and the action the app must ca
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,35 +18,34 @@ from companion.config import Config
 from companion.geometry import rot_2d, vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
+from companion.landing.keyframes import coverage_score, keyframe_order
+from companion.landing.steps import Inputs, Outputs, Setpoint, Transition, VisionRequest
+from companion.landing.table import (
+    _TABLE,
+    ACTIVE,
+    FAULTS,
+    LOCATING,
+    RTL_MODES,
+    STEERED,
+    TRANSITIONS,
+    Action,
+    Command,
+    Event,
+    LandingState,
+    Row,
+    S,
+    table_markdown,
+)
 from companion.teach.model import KeyframeInfo, TeachSummary
 from companion.types import Fix, FlightMode, LandingTarget, NoFix, Range, Severity, VehicleState
 
 F64 = NDArray[np.float64]
 
+#: the landing's vocabulary, importable from here as before the table and the step types had modules of their own
+__all__ = ["ACTIVE", "FAULTS", "LOCATING", "RTL_MODES", "STEERED", "TRANSITIONS", "Action", "Command", "Event",
+           "Inputs", "LandingMachine", "LandingState", "Outputs", "Row", "S", "Setpoint", "Transition",
+           "VisionRequest", "keyframe_order", "table_markdown"]
 
-class LandingState(enum.Enum):
-    IDLE = "IDLE"
-    ASCEND_RECORD = "ASCEND_RECORD"
-    PASSIVE = "PASSIVE"
-    RETURN = "RETURN"
-    DESCEND_MATCH = "DESCEND_MATCH"
-    RECOVERY_CLIMB = "RECOVERY_CLIMB"
-    HOLD_1M = "HOLD_1M"
-    FINAL_DESCENT = "FINAL_DESCENT"
-    LANDED = "LANDED"
-    FALLBACK = "FALLBACK"
-    #: landing.mode = landing_target: the autopilot lands; the companion streams LANDING_TARGET
-    TARGET = "TARGET"
-
-
-S = LandingState
-#: States in which the app has control of the vehicle.
-ACTIVE = frozenset({S.RETURN, S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FINAL_DESCENT})
-RTL_MODES = frozenset({FlightMode.RTL, FlightMode.AUTO_RTL, FlightMode.SMART_RTL})
-#: states in which the vision runs (the app flies, or it tells the autopilot where the target is)
-LOCATING = ACTIVE | {S.TARGET}
-#: states whose setpoints turn the vehicle to its keyframes' heading (control.yaw_kp)
-STEERED = frozenset({S.DESCEND_MATCH, S.RECOVERY_CLIMB, S.HOLD_1M, S.FINAL_DESCENT})
 #: the final descent counts as at the touchdown gate height within this margin above it (m)
 GATE_BAND_M = 0.05
 #: the vehicle counts as standing when its height is within this of the takeoff keyframe's height (m)
@@ -71,238 +68,6 @@ EKF_JUMP_M = 0.5
 #: height gain of the approach to the touchdown gate height (1/s): it tapers the descent so that the
 #: vehicle's vertical lag does not carry it through the gate into the blind zone below
 GATE_APPROACH_KP = 2.0
-
-
-class Event(enum.Enum):
-    ARMED = "armed"
-    RESUMED = "resumed in flight with a stored teach"
-    DISARMED = "disarmed"
-    TEACH_DONE = "teach complete"
-    RTL_NEAR_HOME = "RTL brought the vehicle near home"
-    START_COMMAND = "start command"
-    NO_TEACH_AT_HOME = "RTL reached home but no teach is stored"
-    TARGET_START = "returning home: the autopilot lands, the companion streams LANDING_TARGET"
-    TARGET_LEFT = "the vehicle left RTL/LAND: LANDING_TARGET stopped"
-    FIX_ACQUIRED = "visual fix acquired"
-    HOLD_HEIGHT_REACHED = "hold height reached"
-    CONSENSUS_LOST = "consensus lost"
-    FIX_REGAINED = "fix regained"
-    RECOVERY_EXHAUSTED = "recovery ceiling, time or attempts exhausted"
-    ALIGNED = "aligned with the hold keyframe"
-    TOUCHDOWN = "touchdown"
-    GROUND_CONTACT = "on the ground by the companion's own sensors; the autopilot has not seen it"
-    # faults: any active state -> FALLBACK
-    PILOT_OVERRIDE = "pilot changed mode"
-    CONTROL_REFUSED = "autopilot did not enter the guided mode"
-    STALE_SENSOR = "camera, rangefinder or telemetry stale too long"
-    FIX_TIMEOUT = "no fix for too long"
-    GEOFENCE = "left the geofence around the teach path"
-    LANDING_TIMEOUT = "landing took too long"
-    PIPELINE_ERROR = "pipeline error"
-    ABORT_COMMAND = "abort command"
-
-
-FAULTS = (Event.PILOT_OVERRIDE, Event.CONTROL_REFUSED, Event.STALE_SENSOR, Event.FIX_TIMEOUT, Event.GEOFENCE,
-          Event.LANDING_TIMEOUT, Event.PIPELINE_ERROR, Event.ABORT_COMMAND)
-
-
-class Action(enum.Enum):
-    NONE = "none"
-    TAKE_CONTROL = "take control"
-    RELEASE_FALLBACK = "release to the fallback mode"
-    RELEASE_TO_PILOT = "stop sending setpoints; the pilot's mode stays"
-    RELEASE_LAND = "hand the vehicle on the ground to the autopilot's LAND (it disarms when its detector fires)"
-    DISARM = "disarm"
-
-
-class Command(enum.Enum):
-    """Operator commands (GCS / MQTT)."""
-
-    START = "start"
-    ABORT = "abort"
-    #: the app restarted mid-landing (the store says so): start again, also from GUIDED
-    RESUME = "resume"
-
-
-@dataclass(frozen=True, slots=True)
-class Row:
-    state: LandingState
-    event: Event
-    guard: str
-    next: LandingState
-    action: Action
-
-
-def _rows() -> tuple[Row, ...]:
-    rows = [
-        Row(S.IDLE, Event.ARMED, "armed on the ground (a stored teach of an earlier flight is dropped)",
-            S.ASCEND_RECORD, Action.NONE),
-        Row(S.IDLE, Event.RESUMED, "armed and already in the air (stored teach loaded, or none)", S.PASSIVE,
-            Action.NONE),
-        Row(S.ASCEND_RECORD, Event.TEACH_DONE, "top keyframe taken or climb ended", S.PASSIVE, Action.NONE),
-        Row(S.ASCEND_RECORD, Event.DISARMED, "disarmed before the teach ended", S.IDLE, Action.NONE),
-        Row(S.PASSIVE, Event.RTL_NEAR_HOME, "RTL mode or RTL item, near home, at landing height, slow", S.RETURN,
-            Action.TAKE_CONTROL),
-        Row(S.PASSIVE, Event.START_COMMAND, "operator start in RTL near home (or the app's own resume in GUIDED), "
-            "teach loaded", S.RETURN, Action.TAKE_CONTROL),
-        Row(S.PASSIVE, Event.NO_TEACH_AT_HOME, "RTL near home at landing height, no usable teach", S.FALLBACK,
-            Action.RELEASE_FALLBACK),
-        Row(S.PASSIVE, Event.DISARMED, "flight ended without a precision landing", S.IDLE, Action.NONE),
-        Row(S.PASSIVE, Event.TARGET_START, "landing_target mode: RTL/LAND near home below target_max_height_m, "
-            "teach loaded", S.TARGET, Action.NONE),
-        Row(S.TARGET, Event.TARGET_LEFT, "mode is no longer RTL or LAND (the pilot or a mission)", S.PASSIVE,
-            Action.NONE),
-        Row(S.TARGET, Event.TOUCHDOWN, "autopilot reports landed (it disarms by itself)", S.LANDED, Action.NONE),
-        Row(S.TARGET, Event.DISARMED, "disarmed", S.IDLE, Action.NONE),
-        Row(S.RETURN, Event.FIX_ACQUIRED, "a fix passed the gate", S.DESCEND_MATCH, Action.NONE),
-        Row(S.DESCEND_MATCH, Event.HOLD_HEIGHT_REACHED, "height <= hold height", S.HOLD_1M, Action.NONE),
-        Row(S.DESCEND_MATCH, Event.CONSENSUS_LOST, "N frames without consensus, attempts left", S.RECOVERY_CLIMB,
-            Action.NONE),
-        Row(S.DESCEND_MATCH, Event.RECOVERY_EXHAUSTED, "N frames without consensus, no attempts left", S.FALLBACK,
-            Action.RELEASE_FALLBACK),
-        Row(S.RECOVERY_CLIMB, Event.FIX_REGAINED, "a fix passed the gate", S.DESCEND_MATCH, Action.NONE),
-        Row(S.RECOVERY_CLIMB, Event.RECOVERY_EXHAUSTED, "ceiling or recovery time reached", S.FALLBACK,
-            Action.RELEASE_FALLBACK),
-        Row(S.HOLD_1M, Event.CONSENSUS_LOST, "N frames without consensus, attempts left", S.RECOVERY_CLIMB,
-            Action.NONE),
-        Row(S.HOLD_1M, Event.RECOVERY_EXHAUSTED, "N frames without consensus, no attempts left", S.FALLBACK,
-            Action.RELEASE_FALLBACK),
-        Row(S.HOLD_1M, Event.ALIGNED, "error < threshold for N fresh fixes", S.FINAL_DESCENT, Action.NONE),
-        Row(S.FINAL_DESCENT, Event.TOUCHDOWN, "autopilot reports landed", S.LANDED, Action.DISARM),
-        Row(S.FINAL_DESCENT, Event.GROUND_CONTACT, "range at the takeoff height, no vertical motion, for "
-            "ground_contact_s; autopilot still reports in the air", S.LANDED, Action.RELEASE_LAND),
-        Row(S.LANDED, Event.DISARMED, "disarmed", S.IDLE, Action.NONE),
-        Row(S.FALLBACK, Event.DISARMED, "disarmed", S.IDLE, Action.NONE),
-    ]
-    for s in sorted(ACTIVE, key=lambda x: x.value):
-        for e in FAULTS:
-            if s in (S.FINAL_DESCENT, S.RECOVERY_CLIMB) and e is Event.FIX_TIMEOUT:
-                continue  # the final descent may be blind; the recovery climb has its own time limit
-            act = Action.RELEASE_TO_PILOT if e is Event.PILOT_OVERRIDE else Action.RELEASE_FALLBACK
-            rows.append(Row(s, e, "any time", S.FALLBACK, act))
-    return tuple(rows)
-
-
-#: The transition table (docs/design.md shows it: table_markdown()), one row per (state, event).
-TRANSITIONS: tuple[Row, ...] = _rows()
-_TABLE: dict[tuple[LandingState, Event], Row] = {(r.state, r.event): r for r in TRANSITIONS}
-
-
-def table_markdown() -> str:
-    """The transition table as markdown: every row but the fault rows of the active states, which follow
-    one rule (any fault in any active state: FALLBACK and a hand-off; a pilot's mode change: setpoints
-    stop, the pilot's mode stays)."""
-    lines = ["| state | event | guard | next | action |", "|---|---|---|---|---|"]
-    for r in TRANSITIONS:
-        if r.state in ACTIVE and r.event in FAULTS:
-            continue
-        lines.append(f"| {r.state.value} | {r.event.name} | {r.guard} | {r.next.value} | {r.action.name} |")
-    return "\n".join(lines)
-
-
-@dataclass(frozen=True, slots=True)
-class Inputs:
-    """Everything the machine sees in one step. `now` is the step's clock (the newest frame's time
-    when a frame drives the step)."""
-
-    now: float
-    vehicle: VehicleState | None
-    range: Range | None = None
-    frame_t: float | None = None
-    vision: Fix | NoFix | None = None
-    vision_ekf_ne: tuple[float, float] | None = None  # autopilot position when the frame was taken
-    teach_done: bool = False
-    command: Command | None = None
-    fault: str | None = None
-    #: height above the takeoff plane when the app has a better one than the rangefinder's (steps in
-    #: the ground below held by the EKF height, companion.landing.height); None: from `range`
-    height_m: float | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class Setpoint:
-    north: float
-    east: float
-    down: float
-    yaw_rate: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class Transition:
-    t: float
-    prev: LandingState
-    next: LandingState
-    event: Event
-    action: Action
-    detail: str
-
-
-@dataclass(slots=True)
-class Outputs:
-    state: LandingState
-    setpoint: Setpoint | None = None
-    target: LandingTarget | None = None
-    transition: Transition | None = None
-    messages: list[tuple[Severity, str]] = field(default_factory=list)
-    info: dict[str, float | str | list[float] | None] = field(default_factory=dict)
-    #: keep this step's frame as a landing keyframe: its anchor (north, east) and heading (teach.descent_keyframes)
-    descent_keyframe: tuple[float, float, float] | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class VisionRequest:
-    """Which keyframes the app should try for the next frame, in order, and the predicted fix."""
-
-    keyframes: tuple[int, ...]  # positions in TeachSummary.keyframes
-    predicted: tuple[tuple[float, float] | None, ...]
-
-
-def _disk_overlap(r1: float, r2: float, d: float) -> float:
-    """Area of the intersection of two disks of radii r1, r2 whose centres are d apart."""
-    if d >= r1 + r2:
-        return 0.0
-    if d <= abs(r1 - r2):
-        return math.pi * min(r1, r2) ** 2
-    a1 = r1 * r1 * math.acos((d * d + r1 * r1 - r2 * r2) / (2 * d * r1))
-    a2 = r2 * r2 * math.acos((d * d + r2 * r2 - r1 * r1) / (2 * d * r2))
-    k = 0.5 * math.sqrt(max(0.0, (-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2)))
-    return a1 + a2 - k
-
-
-def keyframe_order(kfs: tuple[KeyframeInfo, ...], height_m: float, position: F64, below: int,
-                   n: int = 3) -> list[int]:
-    """The keyframes (positions in `kfs`) most likely to match a frame at `height_m` over `position`
-    (relative to the anchor), best first.
-
-    A keyframe is scored by the share of the live frame's central view (the ground within 45° of the
-    nadir: a disk of radius = height) that the keyframe's central view covers, times a mild penalty
-    for the scale ratio. On a vertical climb that is the keyframe nearest in height (as in the thesis);
-    on a sideways climb the keyframes at the live height were taken a metre or more to the side, and
-    a higher one that still covers the spot below matches better (measured: at a 1 m hold over the
-    takeoff point after a diagonal climb, keyframes at 0.6-1.2 m failed on every frame, those at
-    1.3-1.9 m matched)."""
-    h = max(height_m, 0.05)
-    cands = [j for j, kf in enumerate(kfs) if h / 2.5 <= kf.height_m <= 2.5 * h]
-    if not cands:
-        return [below] + [j for j in (below - 1, below + 1) if 0 <= j < len(kfs)]
-
-    def score(j: int) -> float:  # a landing keyframe only where the takeoff's own cover the spot half as well
-        return coverage_score(kfs[j], h, position) * (LANDING_KEYFRAME_WEIGHT if kfs[j].landing else 1.0)
-
-    return sorted(cands, key=lambda j: (-score(j), abs(kfs[j].height_m - h)))[:n]
-
-
-#: a landing keyframe carries its anchoring fix's error: it is chosen only where it covers the spot twice as well
-LANDING_KEYFRAME_WEIGHT = 0.5
-
-
-def coverage_score(kf: KeyframeInfo, height_m: float, position: F64) -> float:
-    """How well `kf` sees the central view (a disk of radius = height) of a frame at `height_m` over
-    `position`: the covered share, times a mild penalty for the scale ratio (keyframe_order)."""
-    h = max(height_m, 0.05)
-    r = max(kf.height_m, 0.05)
-    d = math.hypot(float(position[0]) - kf.anchor_n, float(position[1]) - kf.anchor_e)
-    return _disk_overlap(h, r, d) / (math.pi * h * h) * math.exp(-0.75 * abs(math.log(r / h)))
 
 
 class LandingMachine:
