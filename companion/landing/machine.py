@@ -8,17 +8,16 @@ TRANSITIONS maps (state, event) to the next state and the action the app must ca
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.geometry import rot_2d, vertical_height, wrap_pi
+from companion.geometry import vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
-from companion.landing.keyframes import coverage_score, keyframe_order
+from companion.landing.keyframes import keyframe_order
 from companion.landing.steps import Inputs, Outputs, Setpoint, Transition, VisionRequest
 from companion.landing.table import (
     _TABLE,
@@ -36,8 +35,9 @@ from companion.landing.table import (
     S,
     table_markdown,
 )
-from companion.teach.model import KeyframeInfo, TeachSummary
-from companion.types import Fix, FlightMode, LandingTarget, NoFix, Range, Severity, VehicleState
+from companion.landing.touchdown import Touchdown
+from companion.teach.model import TeachSummary
+from companion.types import FlightMode, LandingTarget, Severity
 
 F64 = NDArray[np.float64]
 
@@ -46,12 +46,6 @@ __all__ = ["ACTIVE", "FAULTS", "LOCATING", "RTL_MODES", "STEERED", "TRANSITIONS"
            "Inputs", "LandingMachine", "LandingState", "Outputs", "Row", "S", "Setpoint", "Transition",
            "VisionRequest", "keyframe_order", "table_markdown"]
 
-#: the final descent counts as at the touchdown gate height within this margin above it (m)
-GATE_BAND_M = 0.05
-#: the vehicle counts as standing when its height is within this of the takeoff keyframe's height (m)
-GROUND_CONTACT_MARGIN_M = 0.08
-#: ... and its EKF vertical speed is below this (m/s)
-GROUND_CONTACT_SPEED_M_S = 0.15
 #: the autopilot has this long to show GUIDED after the take-over request before CONTROL_REFUSED (s)
 CONTROL_CONFIRM_S = 3.0
 #: the landing starts from RTL at most this far above the landing-start height (m)
@@ -61,16 +55,9 @@ LANDING_START_SPEED_M_S = 0.5
 #: before the first fix of a landing, the fix timeout is longer by this much (the first match is the
 #: hardest: highest, with the GPS offset still unknown) (s)
 FIRST_FIX_GRACE_S = 5.0
-#: within this fraction of its maximum a rangefinder may lose the ground (long range, dark or wet ground)
-RANGE_REACH_FRACTION = 0.9
-#: an EKF position step larger than this beyond what its velocity explains is a jump, not a movement (m)
-EKF_JUMP_M = 0.5
-#: height gain of the approach to the touchdown gate height (1/s): it tapers the descent so that the
-#: vehicle's vertical lag does not carry it through the gate into the blind zone below
-GATE_APPROACH_KP = 2.0
 
 
-class LandingMachine:
+class LandingMachine(Touchdown):
     """Pure precision-landing logic. Feed it `Inputs`; carry out what `Outputs` says."""
 
     def __init__(self, cfg: Config) -> None:
@@ -113,56 +100,7 @@ class LandingMachine:
         """Attach the completed teach pass (None: no precision landing possible)."""
         self.teach = teach if teach is not None and teach.keyframes else None
 
-    # ---- queries --------------------------------------------------------------------------------
-    def target(self) -> F64:
-        t = self.teach
-        return np.zeros(2) if t is None else np.array([t.target_n, t.target_e])
-
-    def position_estimate(self) -> F64 | None:
-        """Estimated position relative to the anchor (NED, m), or None before a fix."""
-        return None if self._ekf_ne is None else self.bias.position(self._ekf_ne)
-
-    def vision_request(self) -> VisionRequest | None:
-        """Keyframes to match the next frame against, or None when no vision is needed."""
-        if self.teach is None or self.state not in LOCATING or self._height is None:
-            return None
-        h = self._height
-        if self.state is S.FINAL_DESCENT and (not self.cfg.control.visual_below_hold
-                                              or h < self.cfg.control.final_visual_min_m):
-            return None
-        kfs = self.teach.keyframes
-        pos = self.position_estimate()
-        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h))
-        fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
-        preds: list[tuple[float, float] | None] = []
-        for j in order:
-            if pos is None or fresh is not Judgement.FOUND:
-                preds.append(None)
-                continue
-            kf = kfs[j]
-            rel = rot_2d(-kf.yaw) @ (pos - np.array([kf.anchor_n, kf.anchor_e]))
-            preds.append((float(rel[0]), float(rel[1])))
-        return VisionRequest(tuple(order), tuple(preds))
-
     # ---- the step ---------------------------------------------------------------------------------
-    def _ekf_jump(self, v: VehicleState, out: Outputs) -> None:
-        """A jump of the EKF position that its velocity does not explain (a GPS glitch, an EKF reset, a
-        switch of GPS) is not a movement of the vehicle: the bias takes it, the estimate stays put."""
-        ne = np.array([v.position.north, v.position.east])
-        vel = np.array([v.velocity.north, v.velocity.east])
-        prev, self._ekf_prev = self._ekf_prev, (v.position.t, ne, vel)
-        if prev is None:
-            return
-        t0, p0, v0 = prev
-        dt = v.position.t - t0
-        if not 0.0 < dt <= 1.0:
-            return
-        jump = ne - (p0 + 0.5 * (v0 + vel) * dt)
-        size = float(np.hypot(*jump))
-        if size > EKF_JUMP_M:
-            self.bias.shift(jump)
-            out.messages.append((Severity.WARNING, f"PL EKF position jumped {size:.1f} m: estimate held"))
-
     def step(self, inp: Inputs) -> Outputs:
         self._now = inp.now
         v = inp.vehicle
@@ -230,66 +168,6 @@ class LandingMachine:
             self.teach = None
 
     # ---- perception -------------------------------------------------------------------------------
-    def _fold_vision(self, inp: Inputs, out: Outputs) -> None:
-        res = inp.vision
-        self.fresh_fix = False
-        if res is None or self.teach is None:
-            return
-        self.last_vision_kf = res.keyframe
-        if isinstance(res, NoFix):
-            self.bad_frames += 1
-            self.last_consensus = res.consensus
-            return
-        self.bad_frames = 0
-        self.last_consensus = res.consensus
-        kf = next((k for k in self.teach.keyframes if k.index == res.keyframe), None)
-        ekf = inp.vision_ekf_ne if inp.vision_ekf_ne is not None else (
-            None if self._ekf_ne is None else (float(self._ekf_ne[0]), float(self._ekf_ne[1])))
-        if kf is None or ekf is None:
-            return
-        rel = rot_2d(kf.yaw) @ np.array([res.dx, res.dy])
-        visual = np.array([kf.anchor_n, kf.anchor_e]) + rel
-        cov = np.asarray(res.cov, dtype=float)
-        var = float(np.trace(cov[:2, :2]) / 2.0) if cov.shape[0] >= 2 and np.all(np.isfinite(cov)) else 1.0
-        floor = (0.005 + 0.004 * max(res.height_m, 0.0)) ** 2
-        self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
-        self.fresh_fix = self.last_gate.accepted
-        self._descent_keyframe(res, kf, visual, out)
-        out.info["innovation_m"] = self.last_gate.innovation_m
-        out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
-        out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
-
-    def _descent_keyframe(self, res: Fix, parent: KeyframeInfo, visual: F64, out: Outputs) -> None:
-        """Ask the app to keep this frame as a landing keyframe (teach.descent_keyframes): descending, on a
-        strong accepted fix, at least descent_keyframe_min_m up, well below the last one, and where no
-        teach keyframe covers the spot. Its heading is the parent's plus the fix's measured turn."""
-        tc, t = self.cfg.teach, self.teach
-        if not tc.descent_keyframes or t is None or self.state is not S.DESCEND_MATCH or not self.fresh_fix:
-            return
-        h = res.height_m
-        if not tc.descent_keyframe_min_m <= h <= t.keyframes[-1].height_m or res.consensus < tc.descent_keyframe_consensus:
-            return
-        landing = [k.height_m for k in t.keyframes if k.landing]
-        if landing and h > tc.descent_keyframe_ratio * min(landing):
-            return
-        if max((coverage_score(k, h, visual) for k in t.keyframes if not k.landing), default=0.0) \
-                >= tc.descent_keyframe_coverage:
-            return
-        out.descent_keyframe = (float(visual[0]), float(visual[1]), wrap_pi(parent.yaw + res.dyaw))
-
-    def add_keyframe(self, info: KeyframeInfo) -> None:
-        """A landing keyframe the app has described: matched from the next frame on (the anchor stays first)."""
-        t = self.teach
-        if t is None:
-            return
-        first = t.keyframes[0].index
-        kfs = sorted((*t.keyframes, info), key=lambda k: (k.index != first, k.height_m))
-        self.teach = dataclasses.replace(t, keyframes=tuple(kfs))
-
-    def next_keyframe_index(self) -> int:
-        """An index no keyframe of the teach has."""
-        return 1 + max((k.index for k in self.teach.keyframes), default=-1) if self.teach else 0
-
     # ---- faults (any active state) -----------------------------------------------------------------
     def _faults(self, inp: Inputs) -> tuple[Event | None, str]:
         sf = self.cfg.safety
@@ -362,11 +240,6 @@ class LandingMachine:
             return self._hold_setpoint()
         v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp))
         return Setpoint(float(v[0]), float(v[1]), down)
-
-    @staticmethod
-    def _velocity(inp: Inputs) -> F64 | None:
-        v = inp.vehicle
-        return None if v is None else np.array([v.velocity.north, v.velocity.east])
 
     def _idle(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
         v = inp.vehicle
@@ -534,90 +407,6 @@ class LandingMachine:
         out.setpoint = self._guide(inp, down)
         return None, ""
 
-    def _final(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
-        v = inp.vehicle
-        if v is not None and not v.in_air:
-            return Event.TOUCHDOWN, ""
-        if self._on_ground(inp):
-            if self._contact_since is None:
-                self._contact_since = inp.now
-            elif inp.now - self._contact_since >= self.cfg.safety.ground_contact_s:
-                return Event.GROUND_CONTACT, f"{inp.now - self._contact_since:.1f} s"
-        else:
-            self._contact_since = None
-        c = self.cfg.control
-        pos = self.position_estimate()
-        if pos is None or self._ekf_ne is None:
-            out.setpoint = Setpoint(0.0, 0.0, c.final_descent_speed_m_s)
-            return None, ""
-        h = self._height if self._height is not None else 0.0
-        down = c.touchdown_speed_m_s if self._dropping else c.final_descent_speed_m_s
-        if self._near_ground(inp):
-            # The last centimetres straight down: a horizontal command into the ground (integral and
-            # disturbance terms grow while the vehicle cannot move) keeps ArduCopter's land detector
-            # from ever seeing the touchdown, and the vehicle would sit armed with its motors running.
-            self.pc.reset()
-            out.setpoint = Setpoint(0.0, 0.0, down)
-            return None, ""
-        err = self.target() - pos
-        vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))
-        dt = 0.0 if self._final_t is None else max(0.0, inp.now - self._final_t)
-        self._final_t = inp.now
-        gate_h = c.touchdown_gate_height_m
-        if gate_h > 0.0 and not self._dropping:
-            down = height_hold(gate_h, h, GATE_APPROACH_KP, c.final_descent_speed_m_s)
-            if h <= gate_h + GATE_BAND_M:
-                opened, why = self._touchdown_gate(inp, err, h)
-                if opened:
-                    self._dropping, down = True, c.touchdown_speed_m_s
-                    out.messages.append((Severity.INFO, f"PL touchdown: {why}"))
-                else:
-                    self._gate_wait_s += dt  # wait at the gate height for a lull, still under visual control
-        out.setpoint = Setpoint(float(vel[0]), float(vel[1]), down)
-        return None, ""
-
-    def _touchdown_gate(self, inp: Inputs, err: F64, h: float) -> tuple[bool, str]:
-        """Open the gate when the vehicle is on the spot and will still be there at touchdown: the error,
-        and the error predicted from the velocity over the drop (plus the autopilot's response delay),
-        both below touchdown_gate_m (growing with the wait, as the alignment threshold does), on a recent
-        fix. In gusts the hold swings back and forth across the spot; dropping on any moment lands
-        wherever the swing is, dropping on a lull lands on the spot."""
-        c = self.cfg.control
-        if self._gate_wait_s >= c.touchdown_wait_max_s:
-            return True, f"no lull in {self._gate_wait_s:.1f} s, landing anyway (error {float(np.hypot(*err)):.2f} m)"
-        sf = self.cfg.safety
-        judged = self.bias.judgement(inp.now, sf.recently_lost_s, sf.fix_timeout_s)
-        if judged is Judgement.LOST or inp.frame_t is None or inp.now - inp.frame_t > sf.camera_timeout_s:
-            return True, "no view at the gate, landing now"  # never hover blind near the ground
-        if judged is not Judgement.FOUND:
-            return False, ""
-        ground = self.teach.keyframes[0].height_m if self.teach is not None else 0.0
-        v = self._velocity(inp)
-        tau = max(h - ground, 0.0) / c.touchdown_speed_m_s + c.response_delay_s
-        miss = -err + (v * tau if v is not None else 0.0)
-        e, m = float(np.hypot(*err)), float(np.hypot(*miss))
-        thr = c.touchdown_gate_m * (1.0 + self._gate_wait_s / c.align_relax_s)  # no lull: take the best there is
-        if e < thr and m < thr:
-            return True, f"on the spot after {self._gate_wait_s:.1f} s (error {e:.2f} m, predicted {m:.2f} m)"
-        return False, ""
-
-    def _beyond_reach(self, r: Range) -> bool:
-        """The held height (EKF, companion.landing.height) is above what the rangefinder can measure:
-        no return there is expected, not a fault."""
-        reach = min(r.max_m, self.cfg.rangefinder.max_m)
-        return self._height is not None and math.isfinite(reach) and self._height > RANGE_REACH_FRACTION * reach
-
-    def _on_ground(self, inp: Inputs) -> bool:
-        """The app's own evidence of touchdown: the height of the takeoff keyframe (or the rangefinder
-        inside its dead zone at the bottom of the descent) and no vertical motion in the EKF."""
-        v = inp.vehicle
-        if v is None or self._height is None or abs(v.velocity.down) > GROUND_CONTACT_SPEED_M_S:
-            return False
-        ground = self.teach.keyframes[0].height_m if self.teach is not None else 0.0
-        usable = inp.range is not None and inp.range.usable
-        return (usable and self._height <= ground + GROUND_CONTACT_MARGIN_M) or \
-            (not usable and self._near_ground(inp))
-
     def _with_heading(self, inp: Inputs, sp: Setpoint) -> Setpoint:
         """The setpoint with a yaw rate that turns the vehicle to its keyframes' heading (control.yaw_kp):
         the keyframe being matched, else the lowest one. Not on the ground's last centimetres (a turn
@@ -632,14 +421,6 @@ class LandingMachine:
         limit = math.radians(c.yaw_rate_max_dps)
         rate = float(np.clip(c.yaw_kp * wrap_pi(kf.yaw - v.attitude.yaw), -limit, limit))
         return Setpoint(sp.north, sp.east, sp.down, rate)
-
-    def _near_ground(self, inp: Inputs) -> bool:
-        """Final descent below the last visual height, or inside the rangefinder's dead zone near the ground."""
-        if self.state is not S.FINAL_DESCENT or self._height is None:
-            return False
-        low = self.cfg.control.final_visual_min_m
-        dead_zone = inp.range is not None and not inp.range.usable and self._height < 2.0 * low
-        return dead_zone or self._height < low
 
     def _terminal(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
         v = inp.vehicle

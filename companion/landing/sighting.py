@@ -1,0 +1,151 @@
+"""The landing machine's sight of the takeoff point: which keyframes to match, folding each fix into the
+visual-EKF bias estimate, the EKF's own jumps, and the landing keyframes (teach.descent_keyframes).
+A part of `LandingMachine` (companion.landing.machine), which sets every attribute declared here."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config
+from companion.geometry import rot_2d, wrap_pi
+from companion.landing.estimator import BiasEstimator, GateResult, Judgement
+from companion.landing.keyframes import coverage_score, keyframe_order
+from companion.landing.steps import Inputs, Outputs, VisionRequest
+from companion.landing.table import LOCATING, LandingState, S
+from companion.teach.model import KeyframeInfo, TeachSummary
+from companion.types import Fix, NoFix, Severity, VehicleState
+
+F64 = NDArray[np.float64]
+
+#: an EKF position step larger than this beyond what its velocity explains is a jump, not a movement (m)
+EKF_JUMP_M = 0.5
+
+
+class Sighting:
+    """Where the machine believes the vehicle is, from the keyframes' fixes and the EKF."""
+
+    cfg: Config
+    state: LandingState
+    teach: TeachSummary | None
+    bias: BiasEstimator
+    last_gate: GateResult | None
+    last_vision_kf: int
+    last_consensus: float
+    bad_frames: int
+    fresh_fix: bool
+    _now: float
+    _height: float | None
+    _ekf_ne: F64 | None
+    _ekf_prev: tuple[float, F64, F64] | None
+
+    def target(self) -> F64:
+        """The takeoff point relative to the anchor (NED, m)."""
+        t = self.teach
+        return np.zeros(2) if t is None else np.array([t.target_n, t.target_e])
+
+    def position_estimate(self) -> F64 | None:
+        """Estimated position relative to the anchor (NED, m), or None before a fix."""
+        return None if self._ekf_ne is None else self.bias.position(self._ekf_ne)
+
+    def vision_request(self) -> VisionRequest | None:
+        """Keyframes to match the next frame against, or None when no vision is needed."""
+        if self.teach is None or self.state not in LOCATING or self._height is None:
+            return None
+        h = self._height
+        if self.state is S.FINAL_DESCENT and (not self.cfg.control.visual_below_hold
+                                              or h < self.cfg.control.final_visual_min_m):
+            return None
+        kfs = self.teach.keyframes
+        pos = self.position_estimate()
+        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h))
+        fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
+        preds: list[tuple[float, float] | None] = []
+        for j in order:
+            if pos is None or fresh is not Judgement.FOUND:
+                preds.append(None)
+                continue
+            kf = kfs[j]
+            rel = rot_2d(-kf.yaw) @ (pos - np.array([kf.anchor_n, kf.anchor_e]))
+            preds.append((float(rel[0]), float(rel[1])))
+        return VisionRequest(tuple(order), tuple(preds))
+
+    def _ekf_jump(self, v: VehicleState, out: Outputs) -> None:
+        """A jump of the EKF position that its velocity does not explain (a GPS glitch, an EKF reset, a
+        switch of GPS) is not a movement of the vehicle: the bias takes it, the estimate stays put."""
+        ne = np.array([v.position.north, v.position.east])
+        vel = np.array([v.velocity.north, v.velocity.east])
+        prev, self._ekf_prev = self._ekf_prev, (v.position.t, ne, vel)
+        if prev is None:
+            return
+        t0, p0, v0 = prev
+        dt = v.position.t - t0
+        if not 0.0 < dt <= 1.0:
+            return
+        jump = ne - (p0 + 0.5 * (v0 + vel) * dt)
+        size = float(np.hypot(*jump))
+        if size > EKF_JUMP_M:
+            self.bias.shift(jump)
+            out.messages.append((Severity.WARNING, f"PL EKF position jumped {size:.1f} m: estimate held"))
+
+    def _fold_vision(self, inp: Inputs, out: Outputs) -> None:
+        res = inp.vision
+        self.fresh_fix = False
+        if res is None or self.teach is None:
+            return
+        self.last_vision_kf = res.keyframe
+        if isinstance(res, NoFix):
+            self.bad_frames += 1
+            self.last_consensus = res.consensus
+            return
+        self.bad_frames = 0
+        self.last_consensus = res.consensus
+        kf = next((k for k in self.teach.keyframes if k.index == res.keyframe), None)
+        ekf = inp.vision_ekf_ne if inp.vision_ekf_ne is not None else (
+            None if self._ekf_ne is None else (float(self._ekf_ne[0]), float(self._ekf_ne[1])))
+        if kf is None or ekf is None:
+            return
+        rel = rot_2d(kf.yaw) @ np.array([res.dx, res.dy])
+        visual = np.array([kf.anchor_n, kf.anchor_e]) + rel
+        cov = np.asarray(res.cov, dtype=float)
+        var = float(np.trace(cov[:2, :2]) / 2.0) if cov.shape[0] >= 2 and np.all(np.isfinite(cov)) else 1.0
+        floor = (0.005 + 0.004 * max(res.height_m, 0.0)) ** 2
+        self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
+        self.fresh_fix = self.last_gate.accepted
+        self._descent_keyframe(res, kf, visual, out)
+        out.info["innovation_m"] = self.last_gate.innovation_m
+        out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
+        out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
+
+    def _descent_keyframe(self, res: Fix, parent: KeyframeInfo, visual: F64, out: Outputs) -> None:
+        """Ask the app to keep this frame as a landing keyframe (teach.descent_keyframes): descending, on a
+        strong accepted fix, at least descent_keyframe_min_m up, well below the last one, and where no
+        teach keyframe covers the spot. Its heading is the parent's plus the fix's measured turn."""
+        tc, t = self.cfg.teach, self.teach
+        if not tc.descent_keyframes or t is None or self.state is not S.DESCEND_MATCH or not self.fresh_fix:
+            return
+        h = res.height_m
+        if not tc.descent_keyframe_min_m <= h <= t.keyframes[-1].height_m or res.consensus < tc.descent_keyframe_consensus:
+            return
+        landing = [k.height_m for k in t.keyframes if k.landing]
+        if landing and h > tc.descent_keyframe_ratio * min(landing):
+            return
+        if max((coverage_score(k, h, visual) for k in t.keyframes if not k.landing), default=0.0) \
+                >= tc.descent_keyframe_coverage:
+            return
+        out.descent_keyframe = (float(visual[0]), float(visual[1]), wrap_pi(parent.yaw + res.dyaw))
+
+    def add_keyframe(self, info: KeyframeInfo) -> None:
+        """A landing keyframe the app has described: matched from the next frame on (the anchor stays first)."""
+        t = self.teach
+        if t is None:
+            return
+        first = t.keyframes[0].index
+        kfs = sorted((*t.keyframes, info), key=lambda k: (k.index != first, k.height_m))
+        self.teach = dataclasses.replace(t, keyframes=tuple(kfs))
+
+    def next_keyframe_index(self) -> int:
+        """An index no keyframe of the teach has."""
+        return 1 + max((k.index for k in self.teach.keyframes), default=-1) if self.teach else 0
