@@ -1,7 +1,7 @@
 """Render benchmark: milliseconds per 1100×1100 fisheye frame on one thread (median and p95).
 
     python bench/render.py [--frames 60] [--world default] [--naive-every 10] [--json]
-    python bench/render.py --profile field [--seed 1]  # the field scene, paired with the ideal world
+    python bench/render.py --profile field [--seed 1] [--path landing]  # the field scene beside the ideal world
     python bench/render.py --docs docs/renders     # regenerate the documentation renders
 
 With --json the last line printed is one JSON object with median_ms and p95_ms. Beside it, in the
@@ -9,7 +9,8 @@ same run, the baseline: a naive per-point renderer on every 10th of the same pos
 
 --profile field renders every pose twice, interleaved: with the seeded `FieldScene` (light, shadows,
 clouds, auto-exposure, relief, objects, people, downwash; simulation time advancing 1/15 s a frame)
-and with the ideal world, so both medians and spreads come from the same machine state.
+and with the ideal world, so both medians and spreads come from the same machine state. The poses
+follow a landing from 10 m to 0.3 m (`landing_path`; `--path random`: the random poses above).
 """
 
 from __future__ import annotations
@@ -108,9 +109,30 @@ def bench(frames: int, world_name: str, lens: str, effects: bool, naive_every: i
     return r
 
 
-def bench_field(frames: int, world_name: str, lens: str, seed: int = 1) -> dict[str, float]:
-    """Paired timing: each random pose rendered with the field scene (`FieldScene.from_seed(seed)`)
-    and with the ideal world, interleaved (alternating which goes first), after 5 warm-up frames."""
+def landing_path(frames: int, seed: int = 0) -> list[tuple[list[float], float, float, float, tuple[float, float, float]]]:
+    """Camera poses along a landing as the app flies one, a frame every 1/15 s of simulated time: from
+    10 m down to 0.3 m with a height falling geometrically (equal frames per halving, as the descent
+    slows near the ground: a real landing spends about half its frames below 2 m), the horizontal
+    offset from the target shrinking with the height (0.3·h, circling), heading drifting by a few
+    degrees, roll/pitch wobbling ±3° and body rates of airframe vibration (0.3 rad/s RMS per axis, seeded)."""
+    rng = np.random.default_rng([seed, 0x1A4D])
+    out = []
+    for i in range(frames):
+        s = i / max(frames - 1, 1)
+        h = 10.0 * (0.3 / 10.0) ** s
+        a = 2.0 * math.pi * 1.5 * s
+        pos = [0.3 * h * math.cos(a), 0.3 * h * math.sin(a), -h]
+        roll, pitch = math.radians(3.0 * math.sin(7.0 * a)), math.radians(3.0 * math.cos(5.0 * a))
+        yaw = math.radians(30.0 + 5.0 * math.sin(a))
+        rates = tuple(float(v) for v in rng.normal(0.0, 0.3, 3))
+        out.append((pos, roll, pitch, yaw, (rates[0], rates[1], rates[2])))
+    return out
+
+
+def bench_field(frames: int, world_name: str, lens: str, seed: int = 1, path: str = "landing") -> dict[str, float]:
+    """Paired timing: each pose rendered with the field scene (`FieldScene.from_seed(seed)`) and with
+    the ideal world, interleaved (alternating which goes first), after 5 warm-up frames. `path`:
+    "landing" (`landing_path`) or "random" (random poses, fixed body rates)."""
     from companion.sim.scene import FieldScene
 
     cv2.setNumThreads(1)
@@ -123,26 +145,35 @@ def bench_field(frames: int, world_name: str, lens: str, seed: int = 1) -> dict[
     scene = FieldScene.from_seed(seed, fw)
     field = Renderer(cam, fw, SensorEffects(), seed=1, scene=scene)
     setup_s = time.perf_counter() - t0
-    rng = np.random.default_rng(0)
+    if path == "landing":
+        poses = landing_path(frames + 5)
+    elif path == "random":
+        rng = np.random.default_rng(0)
+        poses = [(*_pose(rng), (0.05, -0.03, 0.2)) for _ in range(frames + 5)]
+    else:
+        raise ValueError(f"unknown path {path!r} (landing or random)")
     times: dict[str, list[float]] = {"field": [], "ideal": []}
     cpu: dict[str, list[float]] = {"field": [], "ideal": []}
-    for i in range(frames + 5):
-        pos, roll, pitch, yaw = _pose(rng)
+    for i, (pos, roll, pitch, yaw, rates) in enumerate(poses):
+        # the field's ground is tilted: the same height above the plane below the camera
         fpos = [pos[0], pos[1], pos[2] - fw.plane_height(pos[0], pos[1])]
         order = (("field", field, fpos), ("ideal", ideal, pos))
         for name, ren, p in (order if i % 2 else order[::-1]):
             t0, c0 = time.perf_counter(), time.process_time()
-            ren.render(p, roll, pitch, yaw, body_rates=(0.05, -0.03, 0.2), t=i / 15.0)
+            ren.render(p, roll, pitch, yaw, body_rates=rates, t=i / 15.0)
             if i >= 5:
                 times[name].append((time.perf_counter() - t0) * 1000.0)
                 cpu[name].append((time.process_time() - c0) * 1000.0)
     r: dict[str, float] = {"frames": frames, "setup_s": setup_s, "width": cam.width, "height": cam.height}
     for name in ("field", "ideal"):
         a = np.array(times[name])
+        c = np.array(cpu[name])
         r.update({f"{name}_median_ms": float(np.median(a)), f"{name}_q1_ms": float(np.percentile(a, 25)),
                   f"{name}_q3_ms": float(np.percentile(a, 75)), f"{name}_p95_ms": float(np.percentile(a, 95)),
-                  f"{name}_cpu_median_ms": float(np.median(cpu[name]))})
+                  f"{name}_cpu_median_ms": float(np.median(c)), f"{name}_cpu_q1_ms": float(np.percentile(c, 25)),
+                  f"{name}_cpu_q3_ms": float(np.percentile(c, 75))})
     r["ratio"] = float(np.median(np.array(times["field"]) / np.array(times["ideal"])))
+    r["cpu_ratio"] = float(np.median(np.array(cpu["field"]) / np.array(cpu["ideal"])))
     return r
 
 
@@ -223,18 +254,22 @@ def main() -> None:
     ap.add_argument("--profile", choices=("ideal", "field"), default="ideal",
                     help="field: time the field scene, paired pose by pose with the ideal world")
     ap.add_argument("--seed", type=int, default=1, help="seed of the field scene (--profile field)")
+    ap.add_argument("--path", choices=("landing", "random"), default="landing",
+                    help="poses of --profile field: along a landing (default) or random")
     args = ap.parse_args()
     if args.docs is not None:
         docs(args.docs)
         return
     if args.profile == "field":
-        f = bench_field(max(50, args.frames), args.world, args.lens, args.seed)
-        print(f"render {f['width']}x{f['height']} {args.lens}, 1 thread, {f['frames']} poses, each rendered twice "
-              f"(interleaved); field scene seed {args.seed}; target: field median <= 25 ms")
+        f = bench_field(max(50, args.frames), args.world, args.lens, args.seed, args.path)
+        print(f"render {f['width']}x{f['height']} {args.lens}, 1 thread, {f['frames']} poses ({args.path} path), each "
+              f"rendered twice (interleaved); field scene seed {args.seed}; target: field median <= 25 ms")
         for name in ("field", "ideal"):
             print(f"  {name:5s}: median {f[name + '_median_ms']:5.1f} ms (quartiles {f[name + '_q1_ms']:.1f}-"
-                  f"{f[name + '_q3_ms']:.1f}), p95 {f[name + '_p95_ms']:.1f} ms, CPU median {f[name + '_cpu_median_ms']:.1f} ms")
-        print(f"  field / ideal, median of the per-pose ratios: {f['ratio']:.2f}; scene setup {f['setup_s']:.2f} s")
+                  f"{f[name + '_q3_ms']:.1f}), p95 {f[name + '_p95_ms']:.1f} ms; CPU time median "
+                  f"{f[name + '_cpu_median_ms']:.1f} ms (quartiles {f[name + '_cpu_q1_ms']:.1f}-{f[name + '_cpu_q3_ms']:.1f})")
+        print(f"  field / ideal, median of the per-pose ratios: wall {f['ratio']:.2f}, CPU {f['cpu_ratio']:.2f}; "
+              f"scene setup {f['setup_s']:.2f} s")
         if args.json:
             print(json.dumps(f))
         return
