@@ -348,11 +348,10 @@ class Renderer:
             disp = fm["disp"]
             if disp is not None:
                 rx0, ry0, rx1, ry1 = fm["roi"]
-            sky_lut = self._sky_mask_lut()
             b["skyv"].fill(fm["sky"])
         else:
             disp = None
-        constant, u8 = cv2.BORDER_CONSTANT, cv2.CV_8U
+        constant, u8, cmp, le, sky_max = cv2.BORDER_CONSTANT, cv2.CV_8U, cv2.compare, cv2.CMP_LE, float(_EB_SKY_MAX)
         copy_to, add, minmax = cv2.copyTo, cv2.add, cv2.minMaxLoc
         for px, py, beta, oc, wz, wzi, fl, fli, eb, ls, qx, qxi, qy, qyi, site, det, irr, skym, skyv, dxb, dyb \
                 in b["field_chunks"]:
@@ -378,7 +377,7 @@ class Renderer:
                 aw(qx, lx, qx, 0.0, lxo, wz)
                 aw(qy, ly, qy, 0.0, lyo, fl)
                 remap(lmap, wz, fl, linear, irr, constant, far)
-                lut(eb, sky_lut, skym)  # the sky gets the exposure alone
+                cmp(eb, sky_max, le, skym)  # the sky (its exponent byte at most _EB_SKY_MAX) gets the exposure alone
                 copy_to(skyv, skym, irr)
                 mul(site, irr, site, 1.0, u8)
                 moved = False
@@ -429,13 +428,6 @@ class Renderer:
         fx = (float(pos[1]) / w.site_gsd + w.site_origin[0]) / w.site.px
         fy = (-float(pos[0]) / w.site_gsd + w.site_origin[1]) / w.site.py
         return fx - math.floor(fx), fy - math.floor(fy)
-
-    def _sky_mask_lut(self) -> U8:
-        """255 for the exponent bytes of rays that miss the ground, 0 for the rest (for `cv2.LUT`)."""
-        if "sky_lut" not in self._pre:
-            self._pre["sky_lut"] = np.where(np.arange(256) <= _EB_SKY_MAX, 255, 0).astype(np.uint8).reshape(1, 256)
-        lut: U8 = self._pre["sky_lut"]
-        return lut
 
     def _unpack(self, packed: U8) -> U8:
         """The camera image from the packed tiles (pixels of no tile are black)."""
@@ -702,7 +694,7 @@ class Renderer:
             v_p, u_p = np.divmod(self._pre["flat"], W)
             at = np.stack([u_p, v_p], axis=1).astype(np.float32).reshape(self._rows, _COLS, 2)
             eps = 1e-3
-            flows = []
+            flows, nodes = [], []
             for axis in range(3):
                 wv = np.zeros(3)
                 wv[axis] = eps
@@ -710,7 +702,9 @@ class Renderer:
                 uv, ok2 = cam.project(rays - np.cross(wv, rays))
                 f = np.where((ok & ok2)[:, None], (uv - px) / eps, 0.0).astype(np.float32).reshape(gh, gw, 2)
                 flows.append(np.asarray(cv2.remap(f, at / np.float32(step), None, cv2.INTER_LINEAR), np.float32))
+                nodes.append(f.reshape(-1, 2).astype(np.float64))
             self._pre["flows"] = (flows[0], flows[1], flows[2], at)
+            self._pre["flow_nodes"] = np.stack(nodes)  # (axis, node, 2): the coarse grid the flows interpolate
         flows_t: tuple[F32, F32, F32, F32] = self._pre["flows"]
         return flows_t
 
@@ -722,6 +716,11 @@ class Renderer:
             self._pre["flow_max"] = np.array([float(np.abs(f).max()) for f in (fx, fy, fz)])
         if float(np.abs(w_cam) @ self._pre["flow_max"]) < 0.5:
             return None  # a bound on every pixel's motion: no need to build the flow field
+        # a tighter bound: every packed pixel's flow is a convex (bilinear) mix of coarse-grid nodes, so
+        # it is no larger than the largest node's (less a margin far above float32 rounding)
+        nodes = np.tensordot(w_cam, self._pre["flow_nodes"], axes=1)
+        if float(np.abs(nodes).max()) < 0.5 - 1e-3:
+            return None
         flow = np.empty_like(fx)
         cv2.addWeighted(fx, float(w_cam[0]), fy, float(w_cam[1]), 0.0, dst=flow)
         cv2.scaleAdd(fz, float(w_cam[2]), flow, dst=flow)
