@@ -377,7 +377,7 @@ class Renderer:
                 aw(qx, lx, qx, 0.0, lxo, wz)
                 aw(qy, ly, qy, 0.0, lyo, fl)
                 remap(lmap, wz, fl, linear, irr, constant, far)
-                cmp(eb, sky_max, le, skym)  # the sky (its exponent byte at most _EB_SKY_MAX) gets the exposure alone
+                cmp(eb, sky_max, le, skym)  # type: ignore[call-overload]  # the sky (exponent byte <= _EB_SKY_MAX): exposure alone
                 copy_to(skyv, skym, irr)
                 mul(site, irr, site, 1.0, u8)
                 moved = False
