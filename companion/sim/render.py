@@ -854,15 +854,23 @@ def _cones_meet(axes: F64, sins: F64, M: F64, o_l: F64, lo: F64, hi: F64) -> NDA
     distance) · sin(half-angle)."""
     far = np.maximum(np.abs(lo - o_l), np.abs(hi - o_l))  # per axis, to the farther face
     dmax = math.sqrt(float((far * far).sum()))  # farthest corner
-    d = axes @ M.T  # cone axes in object axes
-    d = np.where(np.abs(d) < 1e-12, 1e-12, d)
-    grow = (dmax * sins + 1e-3)[:, None]
-    t1 = (lo - grow - o_l) / d
-    t2 = (hi + grow - o_l) / d
-    t_near = np.minimum(t1, t2).max(1)
-    t_far = np.maximum(t1, t2).min(1)
+    d = np.ascontiguousarray((axes @ M.T).T)  # cone axes in object axes, one row per axis
+    d[np.abs(d) < 1e-12] = 1e-12
+    grow = dmax * sins + 1e-3
+    t_near, t_far = _slab(d[0], lo[0] - o_l[0], hi[0] - o_l[0], grow)
+    for k in (1, 2):  # the slab test axis by axis (a reduction over a short axis is slow in numpy)
+        t1, t2 = _slab(d[k], lo[k] - o_l[k], hi[k] - o_l[k], grow)
+        np.maximum(t_near, t1, out=t_near)
+        np.minimum(t_far, t2, out=t_far)
     ok: NDArray[np.bool_] = (t_near <= t_far) & (t_far > 0)
     return ok
+
+
+def _slab(d: F64, lo: float, hi: float, grow: F64) -> tuple[F64, F64]:
+    """Entry and exit parameters of rays of direction component d through the slab [lo − grow, hi + grow]."""
+    t1 = (lo - grow) / d
+    t2 = (hi + grow) / d
+    return np.minimum(t1, t2), np.maximum(t1, t2)
 
 
 def _object_frame(world: World, o: Box | Patch, pos: F64) -> tuple[F64, F64, F64, F64]:
