@@ -45,7 +45,8 @@ sys.path.insert(0, str(ROOT))
 
 from companion.config import TeachConfig, VisionConfig  # noqa: E402
 from companion.sim.render import Renderer, SensorEffects  # noqa: E402
-from companion.sim.world import LayerSpec, World, WorldSpec  # noqa: E402
+from companion.sim.world import World  # noqa: E402
+from companion.sim.worldspec import LayerSpec, WorldSpec  # noqa: E402
 from companion.types import Attitude, Fix, Frame  # noqa: E402
 from companion.vision.camera import load_camera  # noqa: E402
 from companion.vision.localizer import GroundFeatures, LiveFeatures, Localizer  # noqa: E402

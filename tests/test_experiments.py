@@ -27,7 +27,8 @@ from companion.experiments.runner import (
     write_report,
 )
 from companion.sim.harness import Fault, Scenario, SimHarness
-from companion.sim.world import Box, LayerSpec, World, WorldSpec, parse_world
+from companion.sim.world import World
+from companion.sim.worldspec import Box, LayerSpec, WorldSpec, parse_world
 from companion.vision.camera import camera_from_dict
 
 

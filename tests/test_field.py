@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 
 from companion.geometry import r_world_cam
+from companion.sim.downwash import Downwash
 from companion.sim.light import AutoExposure, CloudShadows, SunPath, solar_position
 from companion.sim.render import Renderer, SensorEffects, pixel_rays
-from companion.sim.scene import Downwash, FieldScene, Lighting, People, Walker
-from companion.sim.world import LayerSpec, World, WorldSpec, bake_pattern
+from companion.sim.scene import FieldScene, Lighting, People, Walker
+from companion.sim.texture import bake_pattern
+from companion.sim.world import World
+from companion.sim.worldspec import LayerSpec, WorldSpec
 from companion.vision.camera import load_camera
 from companion.vision.undistort import Undistorter
 

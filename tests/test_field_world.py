@@ -35,7 +35,7 @@ from companion.sim.field import (
 from companion.sim.harness import Scenario, SimHarness
 from companion.sim.vehicle import EkfErrors, MissionItem, SimVehicle, VehicleParams, ground_effect_gain
 from companion.sim.wind import FieldWind, GpsDrift, Wind, dryden_low_altitude
-from companion.sim.world import Box
+from companion.sim.worldspec import Box
 from companion.types import FlightMode
 from companion.vision.camera import load_camera
 

@@ -12,7 +12,8 @@ import pytest
 
 from companion.config import VisionConfig
 from companion.sim.render import Renderer, SensorEffects
-from companion.sim.world import DEFAULT_SITE, DEFAULT_SITE_GSD, LayerSpec, World, WorldSpec, resolve_path
+from companion.sim.world import World
+from companion.sim.worldspec import DEFAULT_SITE, DEFAULT_SITE_GSD, LayerSpec, WorldSpec, resolve_path
 from companion.types import Attitude, Fix, Frame, NoFix, NoFixReason
 from companion.vision.camera import load_camera
 from companion.vision.features import self_similarity

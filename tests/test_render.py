@@ -10,17 +10,11 @@ import numpy as np
 import pytest
 
 from companion.geometry import r_world_cam
+from companion.sim.mipatlas import MipAtlas
 from companion.sim.render import Renderer, SensorEffects, pixel_rays
-from companion.sim.world import (
-    SKY_GREY,
-    LayerSpec,
-    MipAtlas,
-    World,
-    WorldError,
-    WorldSpec,
-    bake_surface,
-    parse_world,
-)
+from companion.sim.texture import bake_surface
+from companion.sim.world import SKY_GREY, World
+from companion.sim.worldspec import LayerSpec, WorldError, WorldSpec, parse_world
 from companion.vision.camera import load_camera
 from companion.vision.undistort import Undistorter
 

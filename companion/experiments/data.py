@@ -14,7 +14,7 @@ from typing import Any
 
 from companion.ports import CompanionError
 from companion.sim.harness import Scenario, takeoff_path
-from companion.sim.world import ASSETS
+from companion.sim.worldspec import ASSETS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"

@@ -33,7 +33,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.geometry import R_BODY_CAM, r_world_cam
-from companion.sim.world import Box, Patch, World
+from companion.sim.world import World
+from companion.sim.worldspec import Box, Patch
 from companion.vision.camera import CameraModel, calibration_hash
 
 if TYPE_CHECKING:

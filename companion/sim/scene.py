@@ -26,10 +26,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.sim.downwash import Downwash, VehicleShape
 from companion.sim.light import (
     AutoExposure,
     CloudShadows,
@@ -40,55 +40,11 @@ from companion.sim.light import (
     penumbra_sigma,
     sun_vector,
 )
-from companion.sim.world import Box, Light, Patch, World
+from companion.sim.world import World
+from companion.sim.worldspec import Box, Light, Patch
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
-
-GRAVITY = 9.80665
-AIR_DENSITY = 1.225  #: kg/m³, ISA sea level
-
-
-# ------------------------------------------------------------------------------------------ vehicle
-
-@dataclass
-class VehicleShape:
-    """The vehicle seen from above (its shadow) and what sets its downwash: an X quad of `span_m`
-    motor-to-motor diagonal, `prop_diameter_m` propellers, a central body; spinning propellers hide
-    `prop_opacity` of the sun (blade area over disc area, smeared over the exposure)."""
-
-    mass_kg: float = 1.5
-    rotors: int = 4
-    span_m: float = 0.45
-    prop_diameter_m: float = 0.254
-    body_m: tuple[float, float] = (0.20, 0.12)
-    arm_width_m: float = 0.025
-    prop_opacity: float = 0.12
-
-    def outlines(self, north: float, east: float, yaw: float) -> list[tuple[list[F64], float]]:
-        """The vehicle as seen straight from above, centred at (north, east) with heading `yaw` (rad):
-        (outlines (north, east) in world metres, opacity) for the solid parts (body, arms, motors) and
-        for the rotor discs."""
-        if not hasattr(self, "_parts"):
-            bl, bw = self.body_m
-            solid = [np.array([[bl / 2, bw / 2], [bl / 2, -bw / 2], [-bl / 2, -bw / 2], [-bl / 2, bw / 2]])]
-            discs = []
-            r = self.span_m / 2
-            ang = np.linspace(0.0, 2 * math.pi, 20, endpoint=False)
-            disc = np.stack([np.cos(ang), np.sin(ang)], 1)
-            for k in range(self.rotors):
-                a = math.pi / self.rotors + 2 * math.pi * k / self.rotors
-                u = np.array([math.cos(a), math.sin(a)])
-                v = np.array([-u[1], u[0]]) * self.arm_width_m / 2
-                solid.append(np.array([v, r * u + v, r * u - v, -v]))
-                solid.append(r * u + 0.03 * disc)  # motor
-                discs.append(r * u + self.prop_diameter_m / 2 * disc)
-            self._parts = (solid, discs)
-        c, s = math.cos(yaw), math.sin(yaw)
-        rot = np.array([[c, s], [-s, c]])  # row vectors (forward, right) @ rot -> (north, east)
-        at = np.array([north, east])
-        solid, discs = self._parts
-        return [([p @ rot + at for p in solid], 1.0), ([p @ rot + at for p in discs], self.prop_opacity)]
 
 
 # ------------------------------------------------------------------------------------------ light
@@ -204,106 +160,6 @@ class People:
                 world.move_object(w.name, n, e, yaw)
 
 
-@dataclass
-class Downwash:
-    """Rotor downwash on vegetation. Hover induced velocity v_h = √(T / 2ρA) (momentum theory; T the
-    weight, A the rotors' disc area); below the vehicle the merged jet keeps about v_h down to
-    `core_spans` motor spans and then decays like a round turbulent jet, as 1/h. At the ground it
-    spreads over `spot_m` + `spread`·h. A blade of `blade_m` bends by blade·min(1, (u/u_bend)²),
-    radially outward, of which `turbulence` flutters: that part is re-drawn each frame, keeping a
-    correlation exp(−f·Δt) with the last one at the flutter rate f = 0.2·u / `blade_width_m`."""
-
-    vehicle: VehicleShape = field(default_factory=VehicleShape)
-    core_spans: float = 2.5
-    spot_m: float = 0.25
-    spread: float = 0.15
-    blade_m: float = 0.04
-    blade_width_m: float = 0.004
-    bend_speed_m_s: float = 6.0
-    turbulence: float = 0.4
-    correlation_m: float = 0.015
-    seed: int = 0
-    _bank: F32 = field(init=False, repr=False)
-    _rng: np.random.Generator = field(init=False, repr=False)
-
-    _BANK = 256
-
-    def __post_init__(self) -> None:
-        rng = np.random.default_rng([self.seed, 0xD0E])
-        bank = rng.standard_normal((self._BANK, self._BANK, 2)).astype(np.float32)
-        k = np.fft.fftfreq(self._BANK)[:, None] ** 2 + np.fft.fftfreq(self._BANK)[None, :] ** 2
-        filt = np.exp(-2.0 * (math.pi * 1.0) ** 2 * k)  # 1-cell Gaussian: the cell is half the correlation
-        for c in range(2):
-            ch = np.real(np.fft.ifft2(np.fft.fft2(bank[..., c]) * filt))
-            bank[..., c] = ch / max(float(ch.std()), 1e-6)
-        self._bank = np.ascontiguousarray(bank)
-        self._rng = np.random.default_rng([self.seed, 0xD0F])
-
-    def induced_velocity(self) -> float:
-        """v_h = √(T / 2ρA), m/s (about 5.4 for 1.5 kg on four 10-inch propellers)."""
-        v = self.vehicle
-        area = v.rotors * math.pi * (v.prop_diameter_m / 2) ** 2
-        return math.sqrt(v.mass_kg * GRAVITY / (2 * AIR_DENSITY * area))
-
-    def ground_speed(self, height: float) -> float:
-        """Downwash speed reaching the ground from `height` m (m/s)."""
-        core = self.core_spans * self.vehicle.span_m
-        return self.induced_velocity() * min(1.0, core / max(height, 1e-3))
-
-    def amplitude(self, height: float) -> float:
-        """Blade-tip displacement (m) on full vegetation under the vehicle at `height`."""
-        u = self.ground_speed(height)
-        return self.blade_m * min(1.0, (u / self.bend_speed_m_s) ** 2)
-
-    def frame_correlation(self, height: float, dt: float) -> float:
-        """Correlation of the fluttering part between frames dt apart."""
-        f = 0.2 * self.ground_speed(height) / self.blade_width_m
-        return math.exp(-f * dt)
-
-    def fields(self, lm: LightMap, vehicle_ne: tuple[float, float], height: float, vegetation: float,
-               dt: float, out_e: F32, out_n: F32) -> tuple[int, int, int, int] | None:
-        """Displacement (east, north, m) of the ground's fine layer on the light map's texels, written
-        into out_e / out_n inside the returned region (x0, y0, x1, y1); None when it is negligible
-        (below a tenth of a millimetre or of a tenth of the ~h/350 footprint of a pixel below the camera:
-        high above, or hard ground). Outside the region it is 0."""
-        a = self.amplitude(height) * vegetation
-        if a < 1e-4 or a < 0.1 * height / 350.0:  # under a tenth of mm, or of the pixel footprint below
-            return None
-        n = lm.n
-        R = self.spot_m + self.spread * height
-        X, Y = lm.texel(np.array([vehicle_ne[0]]), np.array([vehicle_ne[1]]))
-        rad = 3.0 * R * lm.scale
-        x0, x1 = max(int(X[0] - rad), 0), min(int(X[0] + rad) + 2, n)
-        y0, y1 = max(int(Y[0] - rad), 0), min(int(Y[0] + rad) + 2, n)
-        if x1 <= x0 or y1 <= y0:
-            return None
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
-        de = (xx - np.float32(X[0])) / np.float32(lm.scale)  # metres east of the point below the vehicle
-        dn = -(yy - np.float32(Y[0])) / np.float32(lm.scale)
-        r = np.sqrt(de * de + dn * dn) + np.float32(1e-4)
-        env = (1.0 / (1.0 + (r / np.float32(R)) ** 2) ** 1.5).astype(np.float32)
-        steady = np.float32(a * (1.0 - self.turbulence)) * env / r
-        # fluttering part: the bank (attached to the ground) at a fixed and at a new random offset
-        rho = self.frame_correlation(height, dt)
-        cell = self.correlation_m / 2.0
-        e0 = lm.centre[1] + (x0 - n / 2) / lm.scale
-        n0 = lm.centre[0] - (y0 - n / 2) / lm.scale
-        fl = np.zeros((y1 - y0, x1 - x0, 2), np.float32)
-        for w, off in ((math.sqrt(rho), (0.0, 0.0)), (math.sqrt(max(0.0, 1.0 - rho)),
-                                                     tuple(self._rng.uniform(0, self._BANK * cell, 2)))):
-            if w < 1e-3:
-                continue
-            M = np.array([[1.0 / (lm.scale * cell), 0.0, (e0 + off[0]) / cell],
-                          [0.0, 1.0 / (lm.scale * cell), (-n0 + off[1]) / cell]])
-            wb = cv2.warpAffine(self._bank, M, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_WRAP)
-            fl += np.float32(w) * wb
-        amp = np.float32(a * self.turbulence) * env
-        out_e[y0:y1, x0:x1] = steady * de + amp * fl[..., 0]
-        out_n[y0:y1, x0:x1] = steady * dn + amp * fl[..., 1]
-        return x0, y0, x1, y1
-
-
 # ------------------------------------------------------------------------------------------ the scene
 
 @dataclass
@@ -367,74 +223,11 @@ class FieldScene:
         patches, objects and people are put into `world` (so `world.height_at` sees them)."""
         rng = np.random.default_rng([int(seed), 0xF1E1D])
         vehicle = VehicleShape()
-        lighting = None
-        if light:
-            sun = SunPath(latitude_deg=float(rng.uniform(35.0, 60.0)), day_of_year=float(rng.uniform(60.0, 290.0)),
-                          start_hour=float(rng.uniform(9.0, 17.0)), moving=sun_motion)
-            cl = None
-            if clouds:
-                speed, bearing = float(rng.uniform(3.0, 15.0)), float(rng.uniform(0.0, 2 * math.pi))
-                cl = CloudShadows(cover=float(rng.uniform(0.2, 0.6)), size_m=float(rng.uniform(200.0, 1000.0)),
-                                  edge_m=float(rng.uniform(20.0, 80.0)), drift_north=speed * math.cos(bearing),
-                                  drift_east=speed * math.sin(bearing), seed=int(rng.integers(1 << 30)))
-            ae = AutoExposure() if exposure else None
-            lighting = Lighting(sun=sun, sun_to_shade=float(rng.uniform(3.0, 5.0)), clouds=cl, exposure=ae,
-                                box_shadows=shadows, vehicle_shadow=shadows)
-        rel = None
-        if relief:
-            kerbs: list[Box] = []
-            b = float(rng.uniform(0, 360))
-            d = float(rng.uniform(1.5, 5.0))  # the kerb's line passes this far from the takeoff point
-            concrete = "textures/concrete_brushed_polyhaven-brushed_concrete.jpg"
-            kerbs.append(Box("kerb", north=d * math.cos(math.radians(b)), east=d * math.sin(math.radians(b)),
-                             yaw_deg=b + 90.0, length_m=float(rng.uniform(6.0, 15.0)), width_m=float(rng.uniform(0.12, 0.30)),
-                             height_m=float(rng.uniform(0.05, 0.20)), texture=concrete, brightness=float(rng.uniform(0.9, 1.4))))
-            b2 = b + float(rng.uniform(90.0, 270.0))
-            d2 = float(rng.uniform(3.0, 6.0))
-            kerbs.append(Box("step", north=d2 * math.cos(math.radians(b2)), east=d2 * math.sin(math.radians(b2)),
-                             yaw_deg=b2 + 90.0, length_m=float(rng.uniform(1.0, 2.5)), width_m=float(rng.uniform(0.3, 0.5)),
-                             height_m=float(rng.uniform(0.10, 0.20)), texture=concrete, brightness=float(rng.uniform(0.8, 1.3))))
-            for i in range(int(rng.integers(1, 3))):
-                r, a = float(rng.uniform(0.8, 6.0)), float(rng.uniform(0, 2 * math.pi))
-                s = float(rng.uniform(0.08, 0.3))
-                kerbs.append(Box(f"stone-{i}", north=r * math.cos(a), east=r * math.sin(a), yaw_deg=float(rng.uniform(0, 180)),
-                                 length_m=s, width_m=s * float(rng.uniform(0.6, 1.0)), height_m=float(rng.uniform(0.03, 0.10)),
-                                 texture="textures/gravel_stones-on-grass_polyhaven-aerial_rocks_01.jpg", gsd_m_per_px=0.004,
-                                 brightness=float(rng.uniform(0.7, 1.3))))
-            rel = Relief(slope_deg=float(rng.uniform(2.0, 8.0)), toward_deg=float(rng.uniform(0, 360)), blocks=kerbs)
-        clut = None
-        if objects:
-            def spot(lo: float, hi: float) -> tuple[float, float, float]:
-                r, a = float(rng.uniform(lo, hi)), float(rng.uniform(0, 2 * math.pi))
-                return r * math.cos(a), r * math.sin(a), float(rng.uniform(0, 180))
-
-            boxes = []
-            n, e, y = spot(7.0, 15.0)
-            boxes.append(Box("car", n, e, y, float(rng.uniform(4.2, 4.8)), float(rng.uniform(1.7, 1.85)),
-                             float(rng.uniform(1.4, 1.6)), brightness=float(rng.uniform(0.5, 1.5))))
-            n, e, y = spot(3.5, 10.0)
-            boxes.append(Box("bench", n, e, y, 1.8, 0.5, 0.45, texture="textures/soil_dirt-twigs_polyhaven-aerial_ground_rock.jpg",
-                             gsd_m_per_px=0.004, brightness=0.9))
-            for i in range(int(rng.integers(1, 3))):
-                n, e, y = spot(4.0, 12.0)
-                s = float(rng.uniform(0.6, 2.0))
-                boxes.append(Box(f"bush-{i}", n, e, y, s, s * float(rng.uniform(0.6, 1.0)), float(rng.uniform(0.5, 1.5)),
-                                 texture="textures/grass_moss-leaves_ambientcg-Ground037.jpg", gsd_m_per_px=0.0025,
-                                 brightness=float(rng.uniform(0.5, 0.8))))
-            clut = Clutter(boxes)
-        ppl = None
-        if people:
-            r, a = float(rng.uniform(3.0, 10.0)), float(rng.uniform(0, 2 * math.pi))
-            walkers = []
-            for i in range(1):
-                wa = float(rng.uniform(0, 2 * math.pi))
-                off = float(rng.uniform(0.0, 8.0))
-                walkers.append(Walker(f"walker-{i}", (off * math.cos(wa), off * math.sin(wa)),
-                                      heading_deg=float(rng.uniform(0, 360)), speed_m_s=float(rng.uniform(1.0, 1.6)),
-                                      length_m=float(rng.uniform(20.0, 40.0)), phase_m=float(rng.uniform(0, 80))))
-            ppl = People(pilot_ne=(r * math.cos(a), r * math.sin(a)), walkers=walkers,
-                         height_m=float(rng.uniform(1.6, 1.9)),
-                         brightness=tuple(float(v) for v in rng.uniform(0.4, 1.4, 1 + len(walkers))))
+        # the draws come in this order, each only for an effect that is on (a seed's scene stays the same)
+        lighting = _draw_lighting(rng, clouds, sun_motion, exposure, shadows) if light else None
+        rel = _draw_relief(rng) if relief else None
+        clut = _draw_clutter(rng) if objects else None
+        ppl = _draw_people(rng) if people else None
         dw = Downwash(vehicle=vehicle, blade_m=float(rng.uniform(0.03, 0.06)), turbulence=float(rng.uniform(0.3, 0.5)),
                       seed=int(rng.integers(1 << 30))) if downwash else None
         scene = cls(lighting=lighting, relief=rel, clutter=clut, people=ppl, downwash=dw, vehicle=vehicle)
@@ -532,3 +325,81 @@ class FieldScene:
             for polys, opacity in self.vehicle.outlines(float(foot[0]), float(foot[1]), yaw):
                 occ.append(Occluder(polys, opacity, sig))
         return occ
+
+
+# ------------------------------------------------------------------------------------------ from_seed's draws
+
+def _draw_lighting(rng: np.random.Generator, clouds: bool, sun_motion: bool, exposure: bool, shadows: bool) -> Lighting:
+    """The sun's course, cloud shadows (if `clouds`) and the sun-to-shade ratio drawn from their ranges."""
+    sun = SunPath(latitude_deg=float(rng.uniform(35.0, 60.0)), day_of_year=float(rng.uniform(60.0, 290.0)),
+                  start_hour=float(rng.uniform(9.0, 17.0)), moving=sun_motion)
+    cl = None
+    if clouds:
+        speed, bearing = float(rng.uniform(3.0, 15.0)), float(rng.uniform(0.0, 2 * math.pi))
+        cl = CloudShadows(cover=float(rng.uniform(0.2, 0.6)), size_m=float(rng.uniform(200.0, 1000.0)),
+                          edge_m=float(rng.uniform(20.0, 80.0)), drift_north=speed * math.cos(bearing),
+                          drift_east=speed * math.sin(bearing), seed=int(rng.integers(1 << 30)))
+    ae = AutoExposure() if exposure else None
+    return Lighting(sun=sun, sun_to_shade=float(rng.uniform(3.0, 5.0)), clouds=cl, exposure=ae,
+                    box_shadows=shadows, vehicle_shadow=shadows)
+
+
+def _draw_relief(rng: np.random.Generator) -> Relief:
+    """A kerb, a step and one or two stones around the takeoff point, on a slope drawn from its range."""
+    kerbs: list[Box] = []
+    b = float(rng.uniform(0, 360))
+    d = float(rng.uniform(1.5, 5.0))  # the kerb's line passes this far from the takeoff point
+    concrete = "textures/concrete_brushed_polyhaven-brushed_concrete.jpg"
+    kerbs.append(Box("kerb", north=d * math.cos(math.radians(b)), east=d * math.sin(math.radians(b)),
+                     yaw_deg=b + 90.0, length_m=float(rng.uniform(6.0, 15.0)), width_m=float(rng.uniform(0.12, 0.30)),
+                     height_m=float(rng.uniform(0.05, 0.20)), texture=concrete, brightness=float(rng.uniform(0.9, 1.4))))
+    b2 = b + float(rng.uniform(90.0, 270.0))
+    d2 = float(rng.uniform(3.0, 6.0))
+    kerbs.append(Box("step", north=d2 * math.cos(math.radians(b2)), east=d2 * math.sin(math.radians(b2)),
+                     yaw_deg=b2 + 90.0, length_m=float(rng.uniform(1.0, 2.5)), width_m=float(rng.uniform(0.3, 0.5)),
+                     height_m=float(rng.uniform(0.10, 0.20)), texture=concrete, brightness=float(rng.uniform(0.8, 1.3))))
+    for i in range(int(rng.integers(1, 3))):
+        r, a = float(rng.uniform(0.8, 6.0)), float(rng.uniform(0, 2 * math.pi))
+        s = float(rng.uniform(0.08, 0.3))
+        kerbs.append(Box(f"stone-{i}", north=r * math.cos(a), east=r * math.sin(a), yaw_deg=float(rng.uniform(0, 180)),
+                         length_m=s, width_m=s * float(rng.uniform(0.6, 1.0)), height_m=float(rng.uniform(0.03, 0.10)),
+                         texture="textures/gravel_stones-on-grass_polyhaven-aerial_rocks_01.jpg", gsd_m_per_px=0.004,
+                         brightness=float(rng.uniform(0.7, 1.3))))
+    return Relief(slope_deg=float(rng.uniform(2.0, 8.0)), toward_deg=float(rng.uniform(0, 360)), blocks=kerbs)
+
+
+def _draw_clutter(rng: np.random.Generator) -> Clutter:
+    """A parked car, a bench and one or two bushes at distances drawn from their ranges."""
+    def spot(lo: float, hi: float) -> tuple[float, float, float]:
+        r, a = float(rng.uniform(lo, hi)), float(rng.uniform(0, 2 * math.pi))
+        return r * math.cos(a), r * math.sin(a), float(rng.uniform(0, 180))
+
+    boxes = []
+    n, e, y = spot(7.0, 15.0)
+    boxes.append(Box("car", n, e, y, float(rng.uniform(4.2, 4.8)), float(rng.uniform(1.7, 1.85)),
+                     float(rng.uniform(1.4, 1.6)), brightness=float(rng.uniform(0.5, 1.5))))
+    n, e, y = spot(3.5, 10.0)
+    boxes.append(Box("bench", n, e, y, 1.8, 0.5, 0.45, texture="textures/soil_dirt-twigs_polyhaven-aerial_ground_rock.jpg",
+                     gsd_m_per_px=0.004, brightness=0.9))
+    for i in range(int(rng.integers(1, 3))):
+        n, e, y = spot(4.0, 12.0)
+        s = float(rng.uniform(0.6, 2.0))
+        boxes.append(Box(f"bush-{i}", n, e, y, s, s * float(rng.uniform(0.6, 1.0)), float(rng.uniform(0.5, 1.5)),
+                         texture="textures/grass_moss-leaves_ambientcg-Ground037.jpg", gsd_m_per_px=0.0025,
+                         brightness=float(rng.uniform(0.5, 0.8))))
+    return Clutter(boxes)
+
+
+def _draw_people(rng: np.random.Generator) -> People:
+    """The pilot 3–10 m from the takeoff point and a walker crossing the area."""
+    r, a = float(rng.uniform(3.0, 10.0)), float(rng.uniform(0, 2 * math.pi))
+    walkers = []
+    for i in range(1):
+        wa = float(rng.uniform(0, 2 * math.pi))
+        off = float(rng.uniform(0.0, 8.0))
+        walkers.append(Walker(f"walker-{i}", (off * math.cos(wa), off * math.sin(wa)),
+                              heading_deg=float(rng.uniform(0, 360)), speed_m_s=float(rng.uniform(1.0, 1.6)),
+                              length_m=float(rng.uniform(20.0, 40.0)), phase_m=float(rng.uniform(0, 80))))
+    return People(pilot_ne=(r * math.cos(a), r * math.sin(a)), walkers=walkers,
+                  height_m=float(rng.uniform(1.6, 1.9)),
+                  brightness=tuple(float(v) for v in rng.uniform(0.4, 1.4, 1 + len(walkers))))
