@@ -10,7 +10,7 @@ with its own parameters that can be left out (None) or switched off:
 * `Clutter`: 3-D objects with parallax (a parked car, a bench, bushes: boxes);
 * `People`: the pilot standing 3–10 m from the takeoff point, turned towards the vehicle, and walkers
   crossing the view (boxes that move between frames and cast shadows);
-* `Downwash`: the rotor downwash displacing the fine layer of grass, leaves and loose material (the
+* `Downwash` (companion.sim.downwash): the rotor downwash displacing the fine layer of grass, leaves and loose material (the
   renderer's detail layer) on vegetated ground, with an amplitude and a frame-to-frame re-arrangement
   that follow the downwash velocity at the ground; hard surfaces stay still.
 
