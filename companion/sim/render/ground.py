@@ -90,6 +90,12 @@ class GroundPass(RenderState):
             cv2.addWeighted(de, c * kx, dn, -sn * kx, 0.0, dst=b["dmx"])
             cv2.addWeighted(de, -sn * ky, dn, -c * ky, 0.0, dst=b["dmy"])
             out["disp"] = (b["dmx"], b["dmy"])
+            # light and displacement in one 4-channel map: where a chunk sees the displaced region one
+            # lookup (4-channel float remaps are vectorised, single-channel ones not) brings all three
+            if "lm4" not in b or b["lm4"].shape[:2] != de.shape:
+                b["lm4"], b["zero"] = np.empty((*de.shape, 4), np.float32), np.zeros_like(de)
+            cv2.merge([lm.map, b["dmx"], b["dmy"], b["zero"]], dst=b["lm4"])
+            out["map4"] = b["lm4"]
             out["roi"] = tuple(float(v) for v in fr.displacement_roi) if fr.displacement_roi is not None else None
         return out
 
@@ -155,11 +161,12 @@ def _ground_kernel(chunks: list[tuple[Any, ...]], site_layer: tuple[Any, ...], d
         disp = fm["disp"]
         if disp is not None:
             rx0, ry0, rx1, ry1 = fm["roi"]
+            lmap4, far4 = fm["map4"], (far, 0.0, 0.0, 0.0)
     else:
         disp = None
     constant, u8, cmp, le, sky_max = cv2.BORDER_CONSTANT, cv2.CV_8U, cv2.compare, cv2.CMP_LE, float(EB_SKY_MAX)
-    copy_to, add, minmax = cv2.copyTo, cv2.add, cv2.minMaxLoc
-    for px, py, beta, oc, wz, wzi, fl, fli, eb, ls, qx, qxi, qy, qyi, site, det, irr, skym, skyv, dxb, dyb \
+    copy_to, add, minmax, extract = cv2.copyTo, cv2.add, cv2.minMaxLoc, cv2.extractChannel
+    for px, py, beta, oc, wz, wzi, fl, fli, eb, ls, qx, qxi, qy, qyi, site, det, irr, skym, skyv, dxb, dyb, l4 \
             in chunks:
         aw(px, c0, py, c1, c2, wz)
         absolute(wz, fl)
@@ -182,18 +189,21 @@ def _ground_kernel(chunks: list[tuple[Any, ...]], site_layer: tuple[Any, ...], d
             # light-map coordinates are affine in the site's period coordinates (X in wz, Y in fl)
             aw(qx, lx, qx, 0.0, lxo, wz)
             aw(qy, ly, qy, 0.0, lyo, fl)
-            remap(lmap, wz, fl, linear, irr, constant, far)
-            cmp(eb, sky_max, le, skym)  # type: ignore[call-overload]  # the sky (exponent byte <= EB_SKY_MAX): exposure alone
-            copy_to(skyv, skym, irr)
-            mul(site, irr, site, 1.0, u8)
             moved = False
             if disp is not None:  # only chunks that can see the displaced region pay for it
                 xlo, xhi, _, _ = minmax(wz)
                 ylo, yhi, _, _ = minmax(fl)
                 moved = xhi >= rx0 and xlo <= rx1 and yhi >= ry0 and ylo <= ry1
-                if moved:
-                    remap(disp[0], wz, fl, linear, dxb, constant, 0.0)
-                    remap(disp[1], wz, fl, linear, dyb, constant, 0.0)
+            if moved:  # light and displacement in one lookup
+                remap(lmap4, wz, fl, linear, l4, constant, far4)
+                extract(l4, 0, irr)
+                extract(l4, 1, dxb)
+                extract(l4, 2, dyb)
+            else:
+                remap(lmap, wz, fl, linear, irr, constant, far)
+            cmp(eb, sky_max, le, skym)  # type: ignore[call-overload]  # the sky (exponent byte <= EB_SKY_MAX): exposure alone
+            copy_to(skyv, skym, irr)
+            mul(site, irr, site, 1.0, u8)
         else:
             moved = False
         lut(eb, det_lut, ls)

@@ -59,6 +59,7 @@ class RenderState:
             buf["part"] = np.empty(c, np.uint8)
             buf["skym"] = np.empty(c, np.uint8)
             buf.update({k: np.empty(c, np.float32) for k in ("irr", "skyv", "dxb", "dyb")})
+            buf["l4"] = np.empty((*c, 4), np.float32)
             buf["out"] = np.empty((self._rows, COLS), np.uint8)
             pre = self._pre
             chunks = []  # per chunk: views of the per-camera planes, the output and the work buffers
@@ -69,8 +70,8 @@ class RenderState:
                 chunks.append((pre["px"][r0:r1], pre["py"][r0:r1], pre["beta"][r0:r1], buf["out"][r0:r1],
                                v["wz"], v["wz"].view(np.int32), v["fl"], v["fl"].view(np.int32), v["eb"], v["ls"],
                                v["qx"], v["qx"].view(np.int32), v["qy"], v["qy"].view(np.int32), v["site"], v["det"]))
-            # ... and the field's: light, sky mask and value, downwash displacement
-            buf["chunks"] = [(*ch, *(buf[k][:ch[0].shape[0]] for k in ("irr", "skym", "skyv", "dxb", "dyb")))
+            # ... and the field's: light, sky mask and value, downwash displacement, the 4-channel lookup
+            buf["chunks"] = [(*ch, *(buf[k][:ch[0].shape[0]] for k in ("irr", "skym", "skyv", "dxb", "dyb", "l4")))
                              for ch in chunks]
             self._buf = buf
         return self._buf
