@@ -10,6 +10,7 @@ import pytest
 
 from companion.geometry import R_BODY_CAM, r_world_cam
 from companion.sim.render import Renderer, SensorEffects
+from companion.sim.render.objects import _object_frame
 from companion.sim.scene import FieldScene
 from companion.sim.world import World
 from companion.sim.worldspec import Box
@@ -77,7 +78,7 @@ def test_object_culling_keeps_every_tile_a_box_is_seen_in(fisheye) -> None:
             t_near = np.nanmax(np.minimum(t1, t2), axis=0)
             t_far = np.nanmin(np.maximum(t1, t2), axis=0)
             seen = np.flatnonzero((t_near <= t_far) & (t_far > 0) & (pre["valid"].ravel() > 0))
-            kept = set(ren._candidates(b, R, pos).tolist())
+            kept = set(ren._candidates(_object_frame(world, b, pos), R).tolist())
             missing = set((seen // 256).tolist()) - kept
             assert not missing, (k, b.name, sorted(missing)[:5])
             assert len(kept) < 0.5 * pre["rows"] * 4

@@ -62,6 +62,9 @@ def precompute(camera: CameraModel) -> dict[str, Any]:
         "mask": mask, "rows": rows, "flat": flat, "valid": plane(valid * 255, np.uint8),
         "px": plane(rays[:, 0] / z), "py": plane(rays[:, 1] / z), "z": plane(z), "beta": plane(alpha / (z * np.abs(z))),
         "alpha": plane(alpha),
+        # the same four per tile, side by side: what a box's candidate tiles gather in one go
+        "tile_planes": np.ascontiguousarray(np.stack([rays[:, 0] / z, rays[:, 1] / z, z, alpha], axis=1)
+                                            .astype(np.float32).reshape(n_all, TILE * TILE, 4).transpose(0, 2, 1)),
         "rays_t": np.ascontiguousarray(rays.T, np.float32), "alpha32": alpha.astype(np.float32),
         "tile_rows": tile_rows,
         "theta": theta.astype(np.float32), "theta_max": float(theta[valid].max()),

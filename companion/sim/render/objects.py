@@ -19,14 +19,17 @@ if TYPE_CHECKING:
 
 
 
+_FACE_NORMALS = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]])  #: face 2a + side
+
+
 class ObjectPass(RenderState):
     """Boxes and patches over the ground (mixed into `Renderer`)."""
 
-    def _candidates(self, o: Box | Patch, R: F64, pos: F64) -> I64:
-        """Tiles whose ray cone can meet the object's volume (see `_cones_meet`). Blocks of 4×4 tiles
-        are tested first, then the tiles of the blocks that pass."""
+    def _candidates(self, frame: tuple[F64, F64, F64, F64], R: F64) -> I64:
+        """Tiles whose ray cone can meet the object's volume (`frame`: see `_object_frame`; the test:
+        `_cones_meet`). Blocks of 4×4 tiles are tested first, then the tiles of the blocks that pass."""
         pre = self._pre
-        rot, o_l, lo, hi = _object_frame(self.world, o, pos)
+        rot, o_l, lo, hi = frame
         M = rot @ R
         blocks = np.flatnonzero(_cones_meet(pre["block_axis"], pre["block_sin"], M, o_l, lo, hi))
         if blocks.size == 0:
@@ -52,18 +55,20 @@ class ObjectPass(RenderState):
                 size = math.sqrt(o.length_m**2 + o.width_m**2 + o.height_m**2)
                 if size < 0.006 * math.dist((o.north, o.east, 0.0), (pos[0], pos[1], pos[2])):
                     continue
-            tiles = self._candidates(o, R, pos)
+            frame = _object_frame(w, o, pos)
+            tiles = self._candidates(frame, R)
             if tiles.size == 0:
                 continue
             if isinstance(o, Box):
-                self._cast_box(o, pos, R, tiles, packed, fr)
+                self._cast_box(o, frame, R, tiles, packed, fr)
                 continue
             idx = (tiles[:, None] * tt + np.arange(tt)).ravel()
             hit, vals = self._cast_patch(o, pos, R, idx, fr)
             if hit.size:
                 flat[idx[hit]] = vals
 
-    def _cast_box(self, o: Box, pos: F64, R: F64, tiles: I64, packed: U8, fr: FieldFrame | None = None) -> None:
+    def _cast_box(self, o: Box, frame: tuple[F64, F64, F64, F64], R: F64, tiles: I64, packed: U8,
+                  fr: FieldFrame | None = None) -> None:
         """Ray-cast a box in the candidate tiles and paint the pixels that see it (in place).
 
         Per face that faces the camera (at most three; they never overlap in the image), only in the
@@ -73,19 +78,17 @@ class ObjectPass(RenderState):
         hit is in front of the camera. The face texture is sampled like the ground (level from the float
         exponent of the footprint, one `cv2.remap`)."""
         pre, w = self._pre, self.world
-        tt = TILE * TILE
-        rot, o_l, lo, hi = _object_frame(w, o, pos)
+        rot, o_l, lo, hi = frame
         M = rot @ R  # camera ray -> object-axis direction
         atlas = w.box_texture(o)
-        normals = np.zeros((6, 3))
-        for a in range(3):
-            normals[2 * a, a], normals[2 * a + 1, a] = -1.0, 1.0
+        normals = _FACE_NORMALS
         shades = w.light.shade(normals @ rot) if fr is None else fr.face_scales(normals @ rot, o.north, o.east)
         gain = o.brightness * atlas_gain(atlas.mean)
         axes, sins = pre["tile_axis"][tiles], pre["tile_sin"][tiles]
         shared: tuple[Any, ...] | None = None
         if tiles.size <= 32:
-            g = tuple(pre[k].reshape(-1, tt)[tiles] for k in ("px", "py", "z", "alpha"))
+            gp = pre["tile_planes"][tiles]  # one gather: (tiles, px py z alpha, 256)
+            g = (gp[:, 0], gp[:, 1], gp[:, 2], gp[:, 3])
             D0 = [np.asarray(cv2.addWeighted(g[0], float(M[j, 0]), g[1], float(M[j, 1]), float(M[j, 2])), np.float32)
                   for j in range(3)]
             shared = (*g, D0)
@@ -100,7 +103,8 @@ class ObjectPass(RenderState):
                     ft = tiles[_cones_meet(axes, sins, M, o_l, f_lo, f_hi)]
                     if ft.size == 0:
                         continue
-                    px, py, z, alpha = (pre[k].reshape(-1, tt)[ft] for k in ("px", "py", "z", "alpha"))
+                    gp = pre["tile_planes"][ft]
+                    px, py, z, alpha = gp[:, 0], gp[:, 1], gp[:, 2], gp[:, 3]
                     D = {}
                     for j in range(3):
                         D[j] = np.empty_like(px)
