@@ -201,8 +201,9 @@ def _ground_kernel(chunks: list[tuple[Any, ...]], site_layer: tuple[Any, ...], d
                 extract(l4, 2, dyb)
             else:
                 remap(lmap, wz, fl, linear, irr, constant, far)
-            cmp(eb, sky_max, le, skym)  # type: ignore[call-overload]  # the sky (exponent byte <= EB_SKY_MAX): exposure alone
-            copy_to(skyv, skym, irr)
+            if minmax(eb)[0] <= sky_max:  # the sky (exponent byte <= EB_SKY_MAX) gets the exposure alone
+                cmp(eb, sky_max, le, skym)  # type: ignore[call-overload]
+                copy_to(skyv, skym, irr)
             mul(site, irr, site, 1.0, u8)
         else:
             moved = False

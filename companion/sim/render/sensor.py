@@ -153,12 +153,15 @@ class SensorPass(RenderState):
 
     def _motion_blur(self, img: U8, flow: F32) -> U8:
         """Packed pixels of `img` averaged along their motion (`taps` samples over the exposure)."""
-        length = float(np.abs(flow).max())
+        lo, hi, _, _ = cv2.minMaxLoc(flow.reshape(flow.shape[0], -1))
+        length = max(-lo, hi)  # the largest |component|, without an array of absolute values
         taps = int(min(9, max(2, math.ceil(length))))
         base = self._unit_flows()[3]
         acc = np.zeros(flow.shape[:2], np.float32)
         mp = np.empty_like(base)
+        tap = np.empty(flow.shape[:2], np.uint8)
         for s in np.linspace(-0.5, 0.5, taps):
             cv2.scaleAdd(flow, float(s), base, dst=mp)
-            cv2.accumulate(cv2.remap(img, mp, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), acc)
+            cv2.remap(img, mp, None, cv2.INTER_LINEAR, tap, cv2.BORDER_CONSTANT)
+            cv2.accumulate(tap, acc)
         return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / taps), np.uint8)
