@@ -36,7 +36,8 @@ from companion.experiments.runner import (
 )
 from companion.sim.harness import SimHarness
 from companion.sim.scenario import Fault, Scenario
-from companion.sim.world import Box, LayerSpec, World, WorldSpec, parse_world
+from companion.sim.world import World
+from companion.sim.worldspec import Box, LayerSpec, WorldSpec, parse_world
 from companion.vision.camera import camera_from_dict
 
 
