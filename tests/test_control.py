@@ -76,3 +76,13 @@ def test_judgement_ages() -> None:
     assert be.judgement(10.5, 1.0, 5.0) is Judgement.FOUND
     assert be.judgement(12.0, 1.0, 5.0) is Judgement.RECENTLY_LOST
     assert be.judgement(16.0, 1.0, 5.0) is Judgement.LOST
+
+
+def test_lead_takes_the_error_where_the_vehicle_will_be() -> None:
+    """control.lead_s: moving towards the target at 0.5 m/s with 0.4 s of lead, the error counts 0.2 m
+    smaller (the command brakes earlier); without lead it is the plain P term."""
+    cfg = ControlConfig(ki=0.0, disturbance_gain=0.0, lead_s=0.4)
+    v = PositionController(cfg).update(0.0, np.array([1.0, 0.0]), 10.0, np.array([0.5, 0.0]))
+    assert v[0] == pytest.approx(cfg.kp * (1.0 - 0.4 * 0.5))
+    plain = PositionController(ControlConfig(ki=0.0, disturbance_gain=0.0))
+    assert plain.update(0.0, np.array([1.0, 0.0]), 10.0, np.array([0.5, 0.0]))[0] == pytest.approx(plain.cfg.kp)
