@@ -70,10 +70,34 @@ def test_slow_baro_drift_is_followed_not_taken_for_a_step() -> None:
 def test_a_step_that_lasts_too_long_re_anchors() -> None:
     gh = GroundHeight(hold_s=5.0)
     gh.update(0.0, 2.0, -1.8)
+    r = gh.update(0.1, 1.0, -1.8)  # the rangefinder jumps by 1 m (an edge) while the EKF stays: a step
+    assert r is not None and not r.on_plane and r.height_m == pytest.approx(2.0)
+    for k in range(2, 80):  # ... that never ends: after hold_s the rangefinder is the takeoff plane again
+        r = gh.update(0.1 * k, 1.0, -1.8)
+    assert r is not None and r.on_plane and r.height_m == 1.0
+
+
+def test_an_ekf_height_reset_is_not_taken_for_a_step() -> None:
+    gh = GroundHeight()
+    gh.update(0.0, 2.0, -1.8)
     r = None
-    for k in range(1, 80):  # the EKF jumps 1 m (a bad baro reading) while the rangefinder stays at 2 m
-        r = gh.update(0.1 * k, 2.0, -2.8)
-    assert r is not None and r.on_plane and r.height_m == 2.0
+    for k in range(1, 20):  # the EKF resets its height by 0.6 m while the rangefinder goes on smoothly
+        r = gh.update(0.1 * k, 2.0 - 0.05 * k, -1.8 + 0.05 * k - (0.6 if k >= 5 else 0.0))
+        assert r is not None and r.on_plane and r.height_m == pytest.approx(2.0 - 0.05 * k)
+    assert gh.steps == 0
+    held = gh.update(2.0, None, -1.8 + 0.05 * 20 - 0.6)  # the reference followed the reset
+    assert held is not None and held.height_m == pytest.approx(1.0, abs=0.02)
+
+
+def test_an_ekf_height_wandering_faster_than_the_drift_time_is_followed() -> None:
+    gh = GroundHeight(drift_tau_s=10.0)
+    t = 0.0
+    while t < 12.0:  # descending at 0.5 m/s from 8 m; the EKF height wanders 0.8 m every 3 s
+        h = 8.0 - 0.5 * t
+        r = gh.update(t, h, -(h + 0.4 * math.sin(2.0 * math.pi * t / 3.0)))
+        assert r is not None and r.on_plane and r.height_m == pytest.approx(h)
+        t += 0.066
+    assert gh.steps == 0
 
 
 def test_the_step_threshold_grows_with_height() -> None:

@@ -9,6 +9,13 @@ reference offset (taken on the ground and tracked slowly, for baro drift); when 
 more than a step, the ground below is not the takeoff plane and the EKF height plus the offset is used
 instead, until the rangefinder agrees again. A disagreement that lasts longer than `hold_s` is taken
 as the new truth (the EKF's own height has drifted), so a wrong reference cannot last a whole landing.
+
+A step is an edge: the rangefinder jumps between two readings (the ground below changes under a beam a
+few centimetres wide). When the disagreement grows while the rangefinder reading goes on smoothly (its
+change from the last reading is what its own rate predicted), it is the EKF's height that moved, not
+the ground: some EKFs (PX4's, with noisy accelerometers) wander by half a metre within seconds, or reset
+their height by that much at once. Then the reference follows the rangefinder at once instead of holding
+the wandering EKF height as if there were a step below.
 """
 
 from __future__ import annotations
@@ -17,6 +24,9 @@ import math
 from dataclasses import dataclass
 
 from companion.config import RangefinderConfig
+
+#: readings further apart than this (s) are not compared for an edge (a dropout: the old rule decides)
+EDGE_GAP_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -44,6 +54,8 @@ class GroundHeight:
         self._ref: float | None = None  # rangefinder height minus EKF height over the takeoff plane
         self._t: float | None = None
         self._off_since: float | None = None
+        #: the last valid rangefinder height, its time and rate (m/s), for telling an edge from EKF motion
+        self._range: tuple[float, float, float] | None = None
         self.steps = 0  #: how many times the ground below left the takeoff plane
         self.last: HeightReading | None = None
 
@@ -74,9 +86,15 @@ class GroundHeight:
         assert self._ref is not None
         held = ekf_up + self._ref
         d = range_height_m - held
-        if abs(d) <= max(self.step_m, self.step_fraction * held):
+        threshold = max(self.step_m, self.step_fraction * held)
+        edge = self._edge(t, range_height_m, threshold)
+        if abs(d) <= threshold:
             self._ref += d * min(1.0, dt / self.drift_tau_s)  # slow: follows baro drift, not terrain
             self._off_since = None
+            self.last = HeightReading(range_height_m, True, 0.0)
+            return self.last
+        if self._off_since is None and edge is False:  # no edge below: the EKF's height moved
+            self.anchor(range_height_m, ekf_down_m)
             self.last = HeightReading(range_height_m, True, 0.0)
             return self.last
         if self._off_since is None:
@@ -88,6 +106,21 @@ class GroundHeight:
             return self.last
         self.last = HeightReading(max(held, 0.0), False, d)
         return self.last
+
+    def _edge(self, t: float, range_height_m: float, threshold: float) -> bool | None:
+        """Whether the rangefinder jumped since its last reading by more than `threshold` beyond what its
+        own rate predicted (an edge below); None without a recent reading to compare with."""
+        prev, self._range = self._range, None
+        if prev is None or not 0.0 < t - prev[1] <= EDGE_GAP_S:
+            self._range = (range_height_m, t, 0.0)
+            return None
+        r0, t0, rate = prev
+        jump = range_height_m - (r0 + rate * (t - t0))
+        if abs(jump) > threshold:
+            self._range = (range_height_m, t, rate)  # the rate across an edge is not the vehicle's
+            return True
+        self._range = (range_height_m, t, (range_height_m - r0) / (t - t0))
+        return False
 
 
 def ground_height_from_config(cfg: RangefinderConfig) -> GroundHeight:
