@@ -33,6 +33,11 @@ CLIMB_STILL_S = 1.5
 CLIMB_STILL_M_S = 0.1
 #: ... or when the vehicle is this far from the takeoff point horizontally (m): it is flying its mission
 TEACH_RADIUS_M = 15.0
+#: before its first keyframe the vehicle counts as standing on the takeoff point while the autopilot says it
+#: is landed and its horizontal speed is below this (m/s); the takeoff point follows the EKF by steps of
+#: GROUND_FOLLOW_M (m) meanwhile
+GROUND_STILL_M_S = 0.3
+GROUND_FOLLOW_M = 0.01
 #: the store's own failures
 STORE_ERRORS = (StoreError, sqlite3.Error, OSError)
 
@@ -148,6 +153,19 @@ class TeachKeeper:
             self.ground.anchor(vertical_height(r.metres, vs.attitude.roll, vs.attitude.pitch), vs.position.down)
         return True
 
+    def _follow_ground(self, teach: TeachSession, vs: VehicleState) -> None:
+        """Still on the ground before the first keyframe: the takeoff point is where the EKF puts the
+        vehicle now. An EKF can wander on the ground between arming and liftoff (PX4's did by 0.3 m in the
+        8 s of its spool-up); the keyframes will be placed in the EKF's frame of their own time, so the
+        takeoff point taken last before liftoff is the one least off against them."""
+        g = teach.ground_ne
+        if g is not None and math.hypot(vs.position.north - g[0], vs.position.east - g[1]) < GROUND_FOLLOW_M:
+            return
+        try:
+            teach.set_ground(vs.position.north, vs.position.east)
+        except STORE_ERRORS as e:
+            self.fail(f"cannot write the keyframe store: {e}")
+
     def fail(self, why: str) -> None:
         log.error("teach failed: %s", why)
         self.say(Severity.ERROR, f"PL teach failed: {why}; the autopilot will land by itself")
@@ -185,6 +203,11 @@ class TeachKeeper:
             return
         teach = self.teach
         assert teach is not None
+        if teach.count == 0 and not vs.in_air and \
+                math.hypot(vs.velocity.north, vs.velocity.east) < GROUND_STILL_M_S:
+            self._follow_ground(teach, vs)
+            if self.broken:
+                return
         if self.chain_task is not None or h is None:  # the climb is over; the chain is being computed
             return
         try:
