@@ -10,6 +10,7 @@ image stands for the camera, the simulator's height for the rangefinder, frame b
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -209,3 +210,55 @@ async def test_restart_mid_landing_resumes_with_start(tmp_path: Path) -> None:
     finally:
         app.stop()
         await asyncio.wait_for(run, 30.0)
+
+
+class BlindOnTheGround(Lockstep):
+    """A rangefinder that reads nothing below `min_m` (PX4 SIH's reads 0 on the ground)."""
+
+    min_m = 0.25
+
+    async def next_frame(self, timeout_s: float) -> Frame | None:
+        self.pilot(self.v)
+        self.v.advance(1.0 / FPS)
+        h = self.v.height_above_ground()
+        self.range = Range(self.v.t, h if h >= self.min_m else 0.0, h >= self.min_m)
+        self._tick.set()
+        self.seq += 1
+        await asyncio.sleep(0)
+        return Frame(self.v.t, self.image, self.seq)
+
+
+async def test_the_takeoff_point_is_the_ekf_position_last_seen_standing(tmp_path: Path) -> None:
+    """No keyframe at arming (the rangefinder is blind on the ground) and the EKF wanders while the vehicle
+    stands: the takeoff point is where the EKF put it just before liftoff, not at arming."""
+    v = SimVehicle(wind=Wind(0.0, 0.0, 0.0, 0), drift=GpsDrift(0.6, 3.0, 0, jitter_m=0.0), seed=0)
+    v.p.imu_noise_rad = 0.0
+    standing: list[tuple[float, float]] = []
+
+    def pilot(v: SimVehicle) -> None:
+        if not v.armed and v.arm_t is None and v.t >= 0.3:
+            v.arm()
+        if v.armed and not v.mission and v.arm_t is not None and v.t >= v.arm_t + 4.0:
+            v.start_mission([MissionItem(0.0, 0.0, 3.0, 1.0)])
+        if v.armed and not v.reported_in_air():
+            p = v.est_position()
+            standing.append((float(p[0]), float(p[1])))
+        if v.mode is FlightMode.AUTO and v.height_above_ground() > 2.5:
+            v.set_mode(FlightMode.LOITER)
+
+    cfg = Config()
+    lens = load_camera(cfg.camera.calibration)
+    src = BlindOnTheGround(v, texture(lens.width, lens.height), pilot)
+    app = App(cfg, vehicle=v, frames=src, rangefinder=src, localizer=Localizer(lens, cfg.vision),
+              store_path=tmp_path / "teach.sqlite", calibration_hash=calibration_hash(lens), clock=lambda: v.t,
+              max_duration_s=600.0)
+    run = asyncio.get_running_loop().create_task(app.run())
+    try:
+        await until(lambda: app.keeper.teach is not None and app.keeper.teach.count > 0, 60.0, "the first keyframe")
+        assert app.store is not None
+        north, east = (float(x) for x in (app.store.meta("ground") or "").split(","))
+        assert math.hypot(standing[0][0] - standing[-1][0], standing[0][1] - standing[-1][1]) > 0.3  # it wandered
+        assert math.hypot(north - standing[-1][0], east - standing[-1][1]) < 0.02
+    finally:
+        app.stop()
+        await asyncio.wait_for(run, 60.0)

@@ -86,7 +86,8 @@ class TeachSession:
         self.links: list[ChainLink] = []
 
     def set_ground(self, north: float, east: float) -> None:
-        """Autopilot position on the ground at arming: the takeoff point."""
+        """Autopilot position on the ground (at arming, then until liftoff): the takeoff point."""
+        north, east = float(north), float(east)  # a numpy scalar's repr would not read back as a number
         self.ground_ne = (north, east)
         self.store.set_meta("ground", f"{north!r},{east!r}")
 
