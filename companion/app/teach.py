@@ -34,9 +34,10 @@ CLIMB_STILL_M_S = 0.1
 #: ... or when the vehicle is this far from the takeoff point horizontally (m): it is flying its mission
 TEACH_RADIUS_M = 15.0
 #: before its first keyframe the vehicle counts as standing on the takeoff point while the autopilot says it
-#: is landed and its horizontal speed is below this (m/s); the takeoff point follows the EKF by steps of
+#: is landed or there is no height yet (a rangefinder blind on the ground; PX4 reports the spool-up as in
+#: the air), and its speed is below this (m/s) both ways; the takeoff point follows the EKF by steps of
 #: GROUND_FOLLOW_M (m) meanwhile
-GROUND_STILL_M_S = 0.3
+GROUND_STILL_M_S = 0.2
 GROUND_FOLLOW_M = 0.01
 #: the store's own failures
 STORE_ERRORS = (StoreError, sqlite3.Error, OSError)
@@ -155,9 +156,9 @@ class TeachKeeper:
 
     def _follow_ground(self, teach: TeachSession, vs: VehicleState) -> None:
         """Still on the ground before the first keyframe: the takeoff point is where the EKF puts the
-        vehicle now. An EKF can wander on the ground between arming and liftoff (PX4's did by 0.3 m in the
-        8 s of its spool-up); the keyframes will be placed in the EKF's frame of their own time, so the
-        takeoff point taken last before liftoff is the one least off against them."""
+        vehicle now. An EKF can wander on the ground between arming and liftoff (PX4 SIH's did by 0.3 m in
+        the 8 s of its spool-up); the keyframes will be placed in the EKF's frame of their own time, so
+        the takeoff point taken last before the vehicle moves is the one least off against them."""
         g = teach.ground_ne
         if g is not None and math.hypot(vs.position.north - g[0], vs.position.east - g[1]) < GROUND_FOLLOW_M:
             return
@@ -203,7 +204,7 @@ class TeachKeeper:
             return
         teach = self.teach
         assert teach is not None
-        if teach.count == 0 and not vs.in_air and \
+        if teach.count == 0 and (h is None or not vs.in_air) and abs(vs.velocity.down) < GROUND_STILL_M_S and \
                 math.hypot(vs.velocity.north, vs.velocity.east) < GROUND_STILL_M_S:
             self._follow_ground(teach, vs)
             if self.broken:
