@@ -253,6 +253,7 @@ class Rig:
             truth = self.camera.truth
             if truth is not None:
                 rec["truth"] = [truth.north, truth.east, -truth.down]
+                rec["truth_att"] = [truth.roll, truth.pitch, truth.yaw]
             rec["wall_t"] = time.monotonic() - self.t0
             rec["speedup"] = self.speedup
             records.append(rec)
@@ -460,6 +461,13 @@ class Rig:
         await self.sim_sleep(3.0)  # the EKF settles on the drifted GPS
         await self.trigger_return()
         await self.vision_phase()
+
+    async def teach_and_return(self, life: Life, weather: Weather, timeout_s: float) -> None:
+        """The mission with the app's teach on the takeoff, then the cruise with the drift ramped in and
+        the return."""
+        await self.start_mission()
+        await self.until(lambda: life.state not in ("IDLE", "ASCEND_RECORD"), 300, "the teach finished (PASSIVE)")
+        await self.cruise_then_return(weather, timeout_s)
 
     async def trigger_return(self) -> None:
         """From the loiter home: on to the mission's RTL item."""

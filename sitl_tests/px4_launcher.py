@@ -267,6 +267,19 @@ class Px4Process(SimProcess):
             raise Px4Error("PX4 has no socket open after start-up")
         return socks
 
+    def listener(self, topic: str, timeout_s: float = 10.0) -> str:
+        """PX4's own view of a uORB topic (`px4-listener <topic> -n 1` through the instance's local
+        command socket): what its modules received, e.g. landing_target_pose from the mavlink receiver."""
+        if not topic.replace("_", "").isalnum():
+            raise Px4Error(f"not a uORB topic name: {topic!r}")
+        cmd = [str(self.config.build / "bin" / "px4-listener"), "--instance", str(self.config.instance), topic,
+               "-n", "1"]
+        try:
+            out = subprocess.run(cmd, cwd=self.workdir, capture_output=True, timeout=timeout_s, check=False)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            raise Px4Error(f"px4-listener {topic}: {e}") from e
+        return (out.stdout + out.stderr).decode(errors="replace")
+
     @property
     def returncode(self) -> int | None:
         return None if self.proc is None else self.proc.returncode

@@ -100,10 +100,11 @@ class Px4Rig(Rig):
 
     @classmethod
     async def start_px4(cls, px4: Callable[..., Px4Process], workdir: Path, params: dict[str, float], *,
-                        speed_factor: float, fps: float = 15.0, with_camera: bool = True) -> Px4Rig:
+                        speed_factor: float, fps: float = 15.0, with_camera: bool = True,
+                        mode: str = "guided") -> Px4Rig:
         proc = px4(params={**PX4_LANDING_PARAMS, **params}, speed_factor=speed_factor)
         gcs = GcsLink(0, target_system=proc.config.system_id, url=proc.config.gcs_url, mode_table=PX4_MODES)
-        cfg = landing_config(proc.config.url, fps, autopilot="px4")
+        cfg = landing_config(proc.config.url, fps, autopilot="px4", mode=mode)
         rig = await cls.assemble(proc, gcs, workdir, cfg, HIL_STATE_QUATERNION, vision_speedup=speed_factor,
                                  cruise_speedup=speed_factor, with_camera=with_camera, ground_fps=GROUND_FPS)
         assert isinstance(rig, Px4Rig)

@@ -8,7 +8,10 @@ teach, the EKF put ~2 m off the truth (GPS antenna offset ramped in, px4_rig.py)
 (c) the pilot switches to Position mode mid-descent: the app lets go at once and never takes it back;
 (d) the companion dies mid-descent: PX4's offboard-loss failsafe returns (COM_OBL_RC_ACT 3);
     a restarted companion (new process, same keyframe store) takes over again and lands;
-(e) PX4's own Return landing in the same conditions: metres off.
+(e) PX4's own Return landing in the same conditions: metres off;
+(f) landing_target mode: the app never takes control; it streams LANDING_TARGET (MAV_FRAME_LOCAL_NED)
+    while PX4's Return lands with its own precision landing (RTL_PLD_MD 2), which must have received
+    the target (its landing_target_pose topic, its precision-landing state changes in its own log).
 
 Each test flies a fresh PX4 (own working folder and instance; parameters from PX4_LANDING_PARAMS and
 the test's own). Errors are true positions from HIL_STATE_QUATERNION, never the EKF's.
@@ -39,12 +42,19 @@ PRECISION_LIMIT_M = 0.15
 WEATHER = Weather()  # 3 m/s from 60 deg; drift 1.6 m N, -1.3 m E ramped over 12 s
 #: PX4's offboard loss: COM_OF_LOSS_T (s) after the last setpoint
 OF_LOSS_T_S = 1.0
+LANDING_TARGET_LIMIT_M = 0.20
+#: PX4's precision landing at the end of Return (units in docs/install.md): required (2), Return lands
+PLD_PARAMS: dict[str, float] = {"RTL_PLD_MD": 2, "RTL_LAND_DELAY": 0, "PLD_HACC_RAD": 0.2, "PLD_FAPPR_ALT": 0.1,
+                                "PLD_BTOUT": 5.0, "PLD_SRCH_ALT": 10.0, "PLD_SRCH_TOUT": 10.0, "PLD_MAX_SRCH": 3}
+#: PX4's own log line on each state of its precision landing (navigator/precland.cpp)
+PRECLAND_LINE = "Precland: switching to "
 
 
 async def start_rig(px4: Callable[..., Px4Process], workdir: Path, params: dict[str, float] | None = None, *,
-                    speed: float = SPEED, with_camera: bool = True, return_by: str = "mission") -> Px4Rig:
+                    speed: float = SPEED, with_camera: bool = True, return_by: str = "mission",
+                    mode: str = "guided") -> Px4Rig:
     rig = await Px4Rig.start_px4(px4, workdir, {**sih_wind(WEATHER), **(params or {})}, speed_factor=speed,
-                                 with_camera=with_camera)
+                                 with_camera=with_camera, mode=mode)
     rig.return_by = return_by
     return rig
 
@@ -231,3 +241,50 @@ async def test_px4_plain_return_lands_off(px4: Callable[..., Px4Process], tmp_pa
           f"{drift:.2f} m at the return); speed factor {PLAIN_SPEED:g}; wall {time.monotonic() - t_wall:.0f} s")
     assert drift > 1.0
     assert err >= 1.0
+
+
+# ---------------------------------------------------------------------------------------------------- (f)
+def uorb_field(text: str, name: str) -> str | None:
+    """A field's value in px4-listener's output (None if absent)."""
+    for line in text.splitlines():
+        key, _, value = line.strip().partition(":")
+        if key == name:
+            return value.strip()
+    return None
+
+
+@pytest.mark.timeout(1200)
+async def test_px4_landing_target_mode_feeds_px4_precision_landing(px4: Callable[..., Px4Process],
+                                                                  tmp_path: Path) -> None:
+    t_wall = time.monotonic()
+    rig = await start_rig(px4, tmp_path, PLD_PARAMS, return_by="mode", mode="landing_target")
+    pose_seen: list[str] = []
+    try:
+        life = await start_with_mission(rig)
+        await rig.teach_and_return(life, WEATHER, 180)
+        await rig.until(lambda: life.state == "TARGET" or not rig.gcs.armed, 180, "LANDING_TARGET streamed")
+        while rig.gcs.armed:  # PX4's own view of the target while it lands
+            if life.vehicle.stats.landing_targets_sent > 0 and not pose_seen:
+                text = await asyncio.to_thread(rig.proc.listener, "landing_target_pose")
+                if uorb_field(text, "abs_pos_valid") == "True":
+                    pose_seen.append(text)
+            await rig.sim_sleep(1.0)
+            assert rig.sim_time() < 900, "PX4's precision landing did not land"
+        err, ekf_err = rig.true_error(), rig.ekf_error()
+        await rig.finish(life, 30)
+        px4_log = rig.proc.log_path.read_text(errors="replace")
+    finally:
+        await rig.close()
+    sent = life.vehicle.stats.landing_targets_sent
+    precland = [line.split(PRECLAND_LINE, 1)[1].strip() for line in px4_log.splitlines() if PRECLAND_LINE in line]
+    pose = "never valid" if not pose_seen else \
+        f"x_abs {uorb_field(pose_seen[0], 'x_abs')} y_abs {uorb_field(pose_seen[0], 'y_abs')}"
+    print(f"\nPX4 SITL landing_target mode: true error {err:.3f} m (EKF off by {ekf_err:.2f} m), {sent} "
+          f"LANDING_TARGET sent; PX4 precision landing states {precland}; landing_target_pose {pose}; "
+          f"states {life.states}; setpoints {life.vehicle.stats.setpoints_sent}; wall {time.monotonic() - t_wall:.0f} s")
+    assert life.vehicle.stats.setpoints_sent == 0  # PX4 flew: the companion never took control
+    assert "TARGET" in life.states and sent > 20
+    assert pose_seen, "PX4's landing_target_pose never showed a valid absolute position"
+    # PX4's states: horizontal approach, descend (above the target), final approach; fallback: a plain landing
+    assert "descend" in precland and "fallback" not in precland, precland
+    assert err <= LANDING_TARGET_LIMIT_M

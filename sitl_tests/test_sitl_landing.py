@@ -330,9 +330,7 @@ async def test_landing_target_mode_feeds_arducopter_precision_landing(sitl: Call
                           cruise_speedup=CRUISE_SPEEDUP, mode="landing_target")
     try:
         life = await start_with_mission(rig)
-        await rig.start_mission()
-        await rig.until(lambda: life.state not in ("IDLE", "ASCEND_RECORD"), 300, "the teach finished (PASSIVE)")
-        await rig.cruise_then_return(WEATHER, 120)
+        await rig.teach_and_return(life, WEATHER, 120)
         await rig.until(lambda: life.state == "TARGET" or not rig.gcs.armed, 180, "LANDING_TARGET streamed")
         await rig.until(lambda: not rig.gcs.armed, 300, "ArduCopter's precision landing landed and disarmed")
         err = rig.true_error()
