@@ -403,6 +403,20 @@ async def test_mavlink_rangefinder_judges_range(rig: tuple[FakeArduCopter, Mavsd
     await rf.close()
 
 
+async def test_px4_is_not_asked_for_a_mission_current_rate() -> None:
+    port = free_udp_port()
+    peer = FakeArduCopter(port, autopilot=modes.MAV_AUTOPILOT_PX4, custom_mode=(4 << 16) | (3 << 24)).start()
+    v = MavsdkVehicle(vehicle_config(port, autopilot="px4"))
+    try:
+        await v.connect()
+        asked = {int(c.param1) for c in peer.commands(511)}  # MAV_CMD_SET_MESSAGE_INTERVAL
+        assert 132 in asked and 42 not in asked  # DISTANCE_SENSOR asked for; MISSION_CURRENT is PX4's own
+        assert "MISSION_CURRENT" not in v.stats.rate_requests_refused
+    finally:
+        await v.close()
+        peer.stop()
+
+
 async def test_wrong_autopilot_flavour_is_refused() -> None:
     port = free_udp_port()
     peer = FakeArduCopter(port).start()

@@ -189,9 +189,11 @@ class Telemetry:
             ("EXTENDED_SYS_STATE", s.action_call("set EXTENDED_SYS_STATE rate",
                                                  tel.set_rate_landed_state(cfg.status_rate_hz))),
             ("DISTANCE_SENSOR", s.set_message_rate(MSG_DISTANCE_SENSOR, cfg.rangefinder_rate_hz, "DISTANCE_SENSOR")),
-            ("MISSION_CURRENT", s.set_message_rate(MSG_MISSION_CURRENT, cfg.status_rate_hz, "MISSION_CURRENT")),
             ("HOME_POSITION", s.set_message_rate(MSG_HOME_POSITION, min(cfg.status_rate_hz, 1.0), "HOME_POSITION")),
         ]
+        if not self.is_px4:  # PX4 sends MISSION_CURRENT on every change (and slowly besides) and refuses a rate
+            requests.append(("MISSION_CURRENT", s.set_message_rate(MSG_MISSION_CURRENT, cfg.status_rate_hz,
+                                                                   "MISSION_CURRENT")))
         results = await asyncio.gather(*(aw for _, aw in requests), return_exceptions=True)
         for (name, _), res in zip(requests, results, strict=True):
             if isinstance(res, VehicleError):
