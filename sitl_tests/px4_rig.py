@@ -68,6 +68,14 @@ PX4_LANDING_PARAMS: dict[str, float] = {
     # noisy accelerometers lift the EKF's height by 0.2-0.7 m on the ground, the app's takeoff plane is
     # anchored there, and it then reads the rangefinder as a ground step and teaches on the EKF's height
     "EKF2_RNG_CTRL": 2,
+    # EKF2's IMU noise set to what SIH simulates once armed (accelerometer 0.5/1.7/1.4 m/s², gyro
+    # 0.14/0.07/0.03 rad/s per axis; EKF2's defaults 0.35 and 0.015 are 3-10 times smaller): with the
+    # defaults the EKF trusts the IMU too much and its attitude is 1-2 deg off (8 deg of yaw in the
+    # climb), its position wanders 0.3-0.5 m within seconds, it misses a third of the liftoff's drift
+    # and its height jumps by half a metre; with these it stays within 5 cm of the truth before the
+    # GPS offset and 1 deg in attitude (the largest values PX4 allows)
+    "EKF2_ACC_NOISE": 1.0,
+    "EKF2_GYR_NOISE": 0.1,
 }
 
 
