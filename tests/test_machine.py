@@ -331,6 +331,21 @@ def test_final_descent_goes_down_at_its_speed_above_the_touchdown_gate() -> None
     assert out.setpoint is not None and out.setpoint.down == pytest.approx(CFG.control.final_descent_speed_m_s)
 
 
+def test_final_descent_slows_for_the_gate_by_the_autopilots_response_time() -> None:
+    c = CFG.control
+    gate = c.touchdown_gate_height_m
+    m = final_at_gate()
+    # sinking at the final speed, 0.3 m above the gate: the vehicle would sink that much while the
+    # autopilot answers (response_delay_s + response_tau_s), so the command is already near zero
+    h = gate + c.final_descent_speed_m_s * (c.response_delay_s + c.response_tau_s)
+    out = m.step(inp(100.1, h=h, vehicle=vs(100.1, h=h, vel=(0.0, 0.0, c.final_descent_speed_m_s))))
+    assert out.setpoint is not None and abs(out.setpoint.down) < 0.05
+    # the same height, not sinking: down toward the gate at the final speed
+    m = final_at_gate()
+    out = m.step(inp(100.1, h=h, vehicle=vs(100.1, h=h)))
+    assert out.setpoint is not None and out.setpoint.down > 0.3
+
+
 def test_touchdown_gate_waits_while_the_vehicle_is_off_the_spot_and_drops_on_it() -> None:
     c = CFG.control
     m = final_at_gate()

@@ -76,7 +76,10 @@ class Touchdown(Sighting):
         self._final_t = inp.now
         gate_h = c.touchdown_gate_height_m
         if gate_h > 0.0 and not self._dropping:
-            down = height_hold(gate_h, h, GATE_APPROACH_KP, c.final_descent_speed_m_s)
+            # aim with the height the vehicle will have sunk to while the autopilot answers (its response
+            # delay and lag): PX4 SIH, answering in ~1 s, overshot the gate into the blind zone otherwise
+            sink = 0.0 if v is None else max(v.velocity.down, 0.0) * (c.response_delay_s + c.response_tau_s)
+            down = height_hold(gate_h, h - sink, GATE_APPROACH_KP, c.final_descent_speed_m_s)
             if h <= gate_h + GATE_BAND_M:
                 opened, why = self._touchdown_gate(inp, err, h)
                 if opened:
