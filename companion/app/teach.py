@@ -34,9 +34,9 @@ CLIMB_STILL_M_S = 0.1
 #: ... or when the vehicle is this far from the takeoff point horizontally (m): it is flying its mission
 TEACH_RADIUS_M = 15.0
 #: before its first keyframe the vehicle counts as standing on the takeoff point while the autopilot says it
-#: is landed or there is no height yet (a rangefinder blind on the ground; PX4 reports the spool-up as in
-#: the air), and its speed is below this (m/s) both ways; the takeoff point follows the EKF by steps of
-#: GROUND_FOLLOW_M (m) meanwhile
+#: is landed and its speed is below this (m/s) both ways; the takeoff point follows the EKF by steps of
+#: GROUND_FOLLOW_M (m) meanwhile. Not beyond the autopilot's landed state: in a slow liftoff in wind
+#: (PX4 SIH, with the rangefinder blind below 0.2 m) the vehicle slid off at less than that speed
 GROUND_STILL_M_S = 0.2
 GROUND_FOLLOW_M = 0.01
 #: the store's own failures
@@ -204,7 +204,7 @@ class TeachKeeper:
             return
         teach = self.teach
         assert teach is not None
-        if teach.count == 0 and (h is None or not vs.in_air) and abs(vs.velocity.down) < GROUND_STILL_M_S and \
+        if teach.count == 0 and not vs.in_air and abs(vs.velocity.down) < GROUND_STILL_M_S and \
                 math.hypot(vs.velocity.north, vs.velocity.east) < GROUND_STILL_M_S:
             self._follow_ground(teach, vs)
             if self.broken:
