@@ -194,7 +194,7 @@ class RangefinderConfig(Section):
     silence_s: float = P(0.3, "no reading for this long yields Range(valid=False)", "s", gt=0.0, le=60.0)
     reconnect_s: float = P(2.0, "reopen the serial port after this long without any byte, and retry a failed open this often", "s", gt=0.0, le=600.0)
     summary_s: float = P(5.0, "interval of the rangefinder rate log line", "s", gt=0.0, le=3600.0)
-    step_m: float = P(0.3, "a rangefinder height this far from the EKF-held height above the takeoff plane means the ground below is not that plane (a deck, a kerb): the EKF-held height is used", "m", gt=0.0, le=100.0)
+    step_m: float = P(0.3, "a rangefinder height this far from the EKF-held height above the takeoff plane, reached by a jump between two readings, means the ground below is not that plane (a deck, a kerb): the EKF-held height is used; reached smoothly, it is the EKF's height that moved and the rangefinder is followed", "m", gt=0.0, le=100.0)
     step_fraction: float = P(0.05, "the step threshold grows to this fraction of the height (rangefinder spread over rough ground)", "", gt=0.0, le=1.0)
     step_hold_s: float = P(15.0, "a step lasting longer than this is taken as EKF height drift: the rangefinder is trusted again", "s", gt=0.0, le=600.0)
     drift_tau_s: float = P(10.0, "time constant with which the EKF-held height follows the rangefinder over the takeoff plane (baro drift)", "s", gt=0.0, le=600.0)
