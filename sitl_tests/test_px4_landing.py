@@ -50,6 +50,11 @@ PLD_PARAMS: dict[str, float] = {"RTL_PLD_MD": 2, "RTL_LAND_DELAY": 0, "PLD_HACC_
 PRECLAND_LINE = "Precland: switching to "
 
 
+def first_visits(states: list[str]) -> list[str]:
+    """Each state once, in the order it was first entered."""
+    return list(dict.fromkeys(states))
+
+
 async def start_rig(px4: Callable[..., Px4Process], workdir: Path, params: dict[str, float] | None = None, *,
                     speed: float = SPEED, with_camera: bool = True, return_by: str = "mission",
                     mode: str = "guided") -> Px4Rig:
@@ -112,9 +117,11 @@ async def precision_landing(px4: Callable[..., Px4Process], workdir: Path, retur
     res = life.app.result
     print(f"\nPX4 SITL precision landing (return by {return_by}): true error {err:.3f} m (EKF off by "
           f"{ekf_err:.2f} m at touchdown, {drift_at_takeover:.2f} m at takeover); states {life.states}; "
-          f"fixes {res.fixes}, no-fix {res.nofixes}; setpoints {life.vehicle.stats.setpoints_sent}; "
+          f"{life.states.count('RECOVERY_CLIMB')} recovery climbs; fixes {res.fixes}, no-fix {res.nofixes}; "
+          f"setpoints {life.vehicle.stats.setpoints_sent}; "
           f"speed factor {SPEED:g}; wall {time.monotonic() - t_wall:.0f} s")
-    assert landing_states(life.states) == NOMINAL, res.transitions
+    # the nominal states in order; a recovery climb (from the descent or the hold) goes back to the descent
+    assert first_visits(landing_states(life.states)) == NOMINAL and life.states[-1] == "LANDED", res.transitions
     # PX4's landed state, or the app's own evidence first (range at the ground, no vertical motion)
     assert transition(life, "LANDED")["event"] in ("TOUCHDOWN", "GROUND_CONTACT")
     assert "FALLBACK" not in life.states
@@ -278,7 +285,8 @@ async def test_px4_landing_target_mode_feeds_px4_precision_landing(px4: Callable
     sent = life.vehicle.stats.landing_targets_sent
     precland = [line.split(PRECLAND_LINE, 1)[1].strip() for line in px4_log.splitlines() if PRECLAND_LINE in line]
     pose = "never valid" if not pose_seen else \
-        f"x_abs {uorb_field(pose_seen[0], 'x_abs')} y_abs {uorb_field(pose_seen[0], 'y_abs')}"
+        f"x_abs {uorb_field(pose_seen[0], 'x_abs')} y_abs {uorb_field(pose_seen[0], 'y_abs')} " \
+        f"timestamp {uorb_field(pose_seen[0], 'timestamp')}"
     print(f"\nPX4 SITL landing_target mode: true error {err:.3f} m (EKF off by {ekf_err:.2f} m), {sent} "
           f"LANDING_TARGET sent; PX4 precision landing states {precland}; landing_target_pose {pose}; "
           f"states {life.states}; setpoints {life.vehicle.stats.setpoints_sent}; wall {time.monotonic() - t_wall:.0f} s")
