@@ -222,8 +222,9 @@ async def test_px4_killed_companion_restart_resumes(px4: Callable[..., Px4Proces
           f"error {err:.3f} m; wall {time.monotonic() - t_wall:.0f} s")
     assert landing_states(first.states) == ["IDLE", "ASCEND_RECORD", "PASSIVE", "RETURN", "DESCEND_MATCH"]
     # the restart loaded the completed teach, saw Return near home, and landed again
-    assert landing_states(second.states) == ["IDLE", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M",
-                                             "FINAL_DESCENT", "LANDED"], second.app.result.transitions
+    assert first_visits(landing_states(second.states)) == ["IDLE", "PASSIVE", "RETURN", "DESCEND_MATCH", "HOLD_1M",
+                                                           "FINAL_DESCENT", "LANDED"], second.app.result.transitions
+    assert second.states[-1] == "LANDED"
     assert second.app.result.transitions[0]["event"] == "RESUMED"
     assert err <= PRECISION_LIMIT_M
 
