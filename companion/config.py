@@ -71,6 +71,9 @@ class VisionConfig(Section):
     tilt_prior_deg: float = P(3.0, "spread of the attitude error the refinement expects (a prior that pulls the correction towards zero)", "deg", gt=0.0, le=20.0)
     gate_radius_m_per_m: float = P(0.25, "match gating radius around a predicted offset, per metre of height (0 disables)", "m/m", ge=0.0, le=5.0)
     gate_yaw_tolerance_deg: float = P(10.0, "yaw uncertainty allowed by the match gate when the predicted yaw is known", "deg", ge=0.0, le=90.0)
+    ambiguity_checks: bool = P(True, "refuse ambiguous fits: a distinct runner-up hypothesis (ambiguity_ratio) or repetitive ground (repetition_fraction) gives NoFix(ambiguous); false: only the consensus floor judges a fit (the thesis)", "")
+    projection: Literal["exact", "small_angle"] = P("exact", "ground projection of the features: exact: each ray rotated by the measured roll and pitch and met with the ground plane; small_angle: the thesis' eqs. 3.2-3.4 (pixel shifted by f sin(angle), scaled by height / f)", "")
+    keyframe_choice: Literal["overlap", "below"] = P("overlap", "keyframes tried for a landing frame: overlap: up to three, ranked by how much of the live view each covers (companion.landing.machine.keyframe_order); below: only the one just below the current height (the thesis)", "")
 
 
 class TeachConfig(Section):
@@ -83,7 +86,7 @@ class TeachConfig(Section):
     min_height_m: float = P(0.25, "lowest height the camera focuses at; the ground anchor is taken here or on the ground", "m", ge=0.0, le=5.0)
     max_body_rate_dps: float = P(60.0, "frames taken above this body rate are skipped (motion blur)", "deg/s", gt=0.0, le=1000.0)
     max_tilt_deg: float = P(25.0, "frames taken above this tilt are skipped", "deg", gt=0.0, le=60.0)
-    fov_shift_fraction: float = P(0.2, "extra keyframe when the view moved sideways by this fraction of its footprint", "", gt=0.0, le=2.0)
+    fov_shift_fraction: float = P(0.2, "extra keyframe when the view moved sideways by this fraction of its footprint (0 disables: keyframes by height only, the thesis)", "", ge=0.0, le=2.0)
     descent_keyframes: bool = P(True, "during the landing, keep a live frame as an extra keyframe (anchored by its accepted fix) where no teach keyframe covers the spot below: after a sideways climb the teach's keyframes at 2-4 m were taken metres to the side and stop matching there", "")
     descent_keyframe_min_m: float = P(2.0, "no extra landing keyframe below this height (lower, the takeoff's own keyframes are over the spot)", "m", gt=0.0, le=50.0)
     descent_keyframe_ratio: float = P(0.8, "a new landing keyframe only below this fraction of the height of the last one", "", gt=0.1, lt=1.0)
@@ -137,6 +140,8 @@ class ControlConfig(Section):
     return_arrive_m: float = P(0.5, "RETURN ends within this distance of the landing start point", "m", gt=0.0, le=10.0)
     yaw_kp: float = P(1.0, "heading alignment gain while the companion flies the landing: the vehicle turns to the heading its keyframes were recorded with, so the camera sees the ground as it did at takeoff (an unknown camera mount tilt, lens error and the ground's relief then cancel between keyframe and live frame); 0 keeps the heading the vehicle comes home with", "1/s", ge=0.0, le=5.0)
     yaw_rate_max_dps: float = P(30.0, "fastest turn of the heading alignment", "deg/s", gt=0.0, le=180.0)
+    target: Literal["takeoff", "keyframe"] = P("takeoff", "what the landing steers to: takeoff: the takeoff point, every fix carried to it through the keyframes chained during the teach; keyframe: the nadir point of the keyframe the last fix matched, so the vehicle retraces the takeoff path and lands below the hold keyframe (the thesis)", "")
+    final_descent_hold: Literal["estimate", "none"] = P("estimate", "horizontal control of the final descent: estimate: the PI holds the position estimate (EKF plus the last visual correction); none: zero horizontal velocity, straight down on the autopilot's own velocity loop (the thesis)", "")
 
 
 class SafetyConfig(Section):
@@ -161,6 +166,9 @@ class SafetyConfig(Section):
     gate_sigma: float = P(4.0, "innovation gate in standard deviations", "sigma", gt=0.0, le=100.0)
     gate_min_m: float = P(0.15, "innovation gate never tighter than this", "m", gt=0.0, le=50.0)
     gate_reject_limit: int = P(6, "consecutive gated-out fixes after which the gate re-initialises on a strong fix", "count", ge=1, le=1000)
+    fix_filter: Literal["kalman", "latest"] = P("kalman", "how fixes become the position estimate: kalman: the EKF-minus-visual offset is Kalman-filtered behind the innovation gate above; latest: every fix replaces it, unfiltered and ungated (the thesis: the PI acts on the newest fix)", "")
+    ekf_jump_m: float = P(0.5, "an EKF position step this much larger than its velocity explains is a jump (GPS glitch, EKF reset): the estimate is held through it (0 disables)", "m", ge=0.0, le=100.0)
+    recovery_hold_fresh: bool = P(True, "a fix younger than recently_lost_s holds off the recovery climb (brief dropouts do not make the vehicle climb); false: recovery_frames frames without consensus climb regardless (the thesis)", "")
     fallback_mode: Literal["LAND", "RTL"] = P("LAND", "autopilot mode the vehicle is handed to on FALLBACK", "")
     handoff_backoff_max_s: float = P(2.0, "a hand-off to the autopilot (fallback, abort, stop, touchdown) repeats its mode request until HEARTBEAT shows the mode, waiting 0.25 s after the first failed try and doubling up to this", "s", gt=0.0, le=60.0)
     handoff_guided_land_s: float = P(20.0, "the autopilot still refuses the hand-off mode after this long with the link up: the app itself descends the vehicle straight down in GUIDED and disarms it on the ground (0: never; it holds and keeps asking)", "s", ge=0.0, le=600.0)
@@ -180,6 +188,7 @@ class CameraConfig(Section):
     stall_timeout_s: float = P(10.0, "frames() raises SensorError after this long without any frame", "s", gt=0.0, le=600.0)
     summary_s: float = P(5.0, "interval of the capture rate and latency log line", "s", gt=0.0, le=3600.0)
     latency_s: float = P(0.0, "time from a frame's exposure to the time stamp its driver gives it (a V4L2 or GStreamer stamp is taken after the readout: 30-80 ms is usual); the app matches each frame with the attitude and EKF position of its exposure", "s", ge=0.0, le=1.0)
+    time_align: bool = P(True, "project and compare each frame with the attitude, height and EKF position of its exposure (interpolated in the vehicle's history); false: with the newest telemetry when the frame is processed (the thesis)", "")
 
 
 class RangefinderConfig(Section):
@@ -295,6 +304,9 @@ class Config(Section):
         if c.touchdown_gate_height_m > 0.0 and not c.final_visual_min_m < c.touchdown_gate_height_m < c.hold_height_m:
             raise ValueError("control.touchdown_gate_height_m must lie between control.final_visual_min_m and "
                              "control.hold_height_m (the wait needs vision), or be 0")
+        if c.final_descent_hold == "none" and c.touchdown_gate_height_m > 0.0:
+            raise ValueError("control.final_descent_hold = \"none\" has no visual control to wait at the touchdown "
+                             "gate with: set control.touchdown_gate_height_m = 0")
         if self.safety.recovery_ceiling_m <= c.landing_start_height_m:
             raise ValueError("safety.recovery_ceiling_m must be above control.landing_start_height_m")
         if self.rangefinder.min_m >= self.rangefinder.max_m:
@@ -333,11 +345,31 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> Config:
         raise ConfigError(_format_errors(err, source)) from None
 
 
+#: configurations shipped with the package, loadable by name (`--config thesis`)
+CONFIG_DIR = Path(__file__).resolve().parent / "assets" / "configs"
+
+
+def shipped_configs() -> list[str]:
+    """Names of the configurations shipped with the package."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml")) if CONFIG_DIR.is_dir() else []
+
+
+def config_path(name_or_path: str | Path) -> Path:
+    """A configuration file's path: a shipped configuration's name ("thesis") or a file path."""
+    p = Path(name_or_path)
+    if p.suffix or len(p.parts) > 1 or p.exists():
+        return p
+    shipped = CONFIG_DIR / f"{p.name}.toml"
+    if shipped.is_file():
+        return shipped
+    raise ConfigError(f"{p}: no such file, nor a shipped configuration (shipped: {', '.join(shipped_configs())})")
+
+
 def load_config(path: str | Path | None) -> Config:
-    """Load and validate a TOML file; None gives the defaults."""
+    """Load and validate a TOML file, or a shipped configuration by name; None gives the defaults."""
     if path is None:
         return Config()
-    p = Path(path)
+    p = config_path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -386,6 +386,8 @@ class App:
     def _at_exposure(self, frame: Frame, vs: VehicleState, h: float | None) -> tuple[VehicleState, float | None]:
         """The vehicle and its height as they were when the frame was exposed (camera.latency_s before
         its stamp): the attitude that projects it, the EKF position the fix is compared with."""
+        if not self.cfg.camera.time_align:
+            return vs, h  # the newest telemetry, as a frame callback without a history sees it
         t = frame.t - self.cfg.camera.latency_s
         past = self.history.at(vs, t)
         if past is vs or h is None:

@@ -1,7 +1,8 @@
 """`companion experiment NAME`: the thesis' chapter-4 experiments in the built-in simulator.
 
 NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, field-sweeps, or all (every experiment
-in one pool of worker processes, then docs/results.md), or safety (the fault matrix, then docs/safety.md). Each writes a markdown table, CSV files and PNG
+in one pool of worker processes, then docs/results.md), or safety (the fault matrix, then docs/safety.md), or
+hardware-check (the thesis' algorithm against its hardware, then its own section of docs/results.md). Each writes a markdown table, CSV files and PNG
 plots into --out/NAME; --json prints the table as one JSON object on the last line.
 """
 
@@ -94,6 +95,10 @@ def run(args: argparse.Namespace) -> int:
         from companion.experiments.safety import write_doc
 
         print(f"\nwrote {write_doc(reports['safety'], Path(args.docs), wall)}")
+    if "hardware-check" in reports:
+        from companion.experiments.results_doc import write_section
+
+        print(f"\nwrote {write_section(reports['hardware-check'], Path(args.docs), out / 'hardware-check', wall)}")
     flights = sum(len(v) for n, v in results.items() if not (n == "lens" and "environments" in results))
     # a re-seen flight carries the per-lens results (a dict); every flight's own "lens" names its camera
     resees = sum(isinstance(r.get("lens"), dict) for r in results.get("environments", results.get("lens", [])))
@@ -128,14 +133,14 @@ def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Nam
     specs = [s for ss in plans.values() for s in ss]
     for s in specs:
         s.keep = args.keep
-        s.scenario = replace(s.scenario, profile=getattr(_module(s.experiment), "FIXED_PROFILE", args.profile))
+        s.scenario = replace(s.scenario, profile=s.profile or getattr(_module(s.experiment), "FIXED_PROFILE", args.profile))
     # the lens re-seen flights are the longest: start them first so the pool ends evenly
     specs.sort(key=lambda s: not s.post)
     for n in plans:
         shutil.rmtree(out / n, ignore_errors=True)
     print(f"{len(specs)} flights in {args.jobs} processes: "
           + ", ".join(f"{n} {len(p)}" for n, p in plans.items()), file=sys.stderr)
-    flown = run_specs(specs, jobs=args.jobs, label=args.name)
+    flown = run_specs(specs, jobs=args.jobs, label=args.name, journal=out / f"{args.name}.journal.jsonl")
     results: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     for r in flown:
         results[r["experiment"]].append(r)

@@ -19,7 +19,7 @@ from companion.sim.trial import run_trial, summarise_trials
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="configuration file (default: built-in defaults)")
+    p.add_argument("--config", help="configuration file, or a shipped one by name: thesis (default: built-in defaults)")
     p.add_argument("--world", help="world description file (TOML)")
     p.add_argument("--ground", help="build the world from this single photograph")
     p.add_argument("--gsd", type=finite_float, help="ground sample distance of --ground (m/px)")

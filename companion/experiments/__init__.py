@@ -21,4 +21,5 @@ EXPERIMENTS: dict[str, str] = {
 #: experiments run only by name (not part of `all` and docs/results.md)
 EXTRA: dict[str, str] = {
     "safety": "companion.experiments.safety",
+    "hardware-check": "companion.experiments.hardware_check",
 }

@@ -45,6 +45,7 @@ class TrialSpec:
     record_live: bool = False  # keep every_nth live frames (for `companion replay`)
     post: str = ""  # "module:function(spec, result) -> dict", merged into the result
     keep: bool = False  # keep the keyframe store and saved frames (else removed after the trial: ~25 MB each)
+    profile: str = ""  # world profile this flight needs whatever --profile says ("": the command's)
     tags: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -67,9 +68,11 @@ class Report:
     notes: list[str] = field(default_factory=list)
     thesis: str = ""  # markdown: the thesis' own table or figure description
     command: str = ""
+    top: dict[str, Any] = field(default_factory=dict)  # figures the JSON object carries at its top level
 
     def to_json(self) -> dict[str, Any]:
-        return {"experiment": self.name, "columns": self.columns, "rows": self.rows, "summary": self.summary}
+        return {"experiment": self.name, "columns": self.columns, "rows": self.rows, "summary": self.summary,
+                **self.top}
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -183,22 +186,32 @@ def _progress(stream: IO[str], label: str, n: int, total: int, t0: float, last: 
 
 
 def run_specs(specs: Sequence[TrialSpec], jobs: int = 2, fn: Callable[[TrialSpec], dict[str, Any]] = run_spec,
-              label: str = "trials", stream: IO[str] | None = None) -> list[dict[str, Any]]:
-    """Fly every spec (jobs > 1: in that many processes); results in the order of `specs`."""
+              label: str = "trials", stream: IO[str] | None = None, journal: Path | None = None) -> list[dict[str, Any]]:
+    """Fly every spec (jobs > 1: in that many processes); results in the order of `specs`. With `journal`,
+    each result is also appended to that file as one JSON line when it comes in (a long run cut short
+    keeps what it flew)."""
     stream = stream or sys.stderr
     results: list[dict[str, Any] | None] = [None] * len(specs)
     t0 = time.monotonic()
+
+    def done(i: int, n: int, r: dict[str, Any]) -> None:
+        results[i] = r
+        if journal is not None:
+            with journal.open("a", encoding="utf-8") as fh:
+                fh.write(json_line(r) + "\n")
+        _progress(stream, label, n, len(specs), t0, r)
+
+    if journal is not None:
+        journal.parent.mkdir(parents=True, exist_ok=True)
+        journal.write_text("", encoding="utf-8")
     if jobs <= 1:
         for i, s in enumerate(specs):
-            results[i] = fn(s)
-            _progress(stream, label, i + 1, len(specs), t0, results[i] or {})
+            done(i, i + 1, fn(s))
     else:
         with ProcessPoolExecutor(max_workers=jobs) as ex:
             futs = {ex.submit(fn, s): i for i, s in enumerate(specs)}
             for n, f in enumerate(as_completed(futs), 1):
-                r = f.result()
-                results[futs[f]] = r
-                _progress(stream, label, n, len(specs), t0, r)
+                done(futs[f], n, f.result())
     if specs:
         stream.write("\n")
     return [r for r in results if r is not None]

@@ -38,10 +38,12 @@ class GateResult:
 
 
 class BiasEstimator:
-    """Kalman filter on the 2-D EKF-minus-visual bias, with an innovation gate."""
+    """Kalman filter on the 2-D EKF-minus-visual bias, with an innovation gate. `filtered=False`: every
+    fix replaces the bias, ungated (the position estimate is then the newest fix carried by the EKF)."""
 
     def __init__(self, *, drift_m_per_sqrt_s: float = 0.05, gate_sigma: float = 4.0, gate_min_m: float = 0.15,
-                 reject_limit: int = 6, reinit_consensus: float = 0.5) -> None:
+                 reject_limit: int = 6, reinit_consensus: float = 0.5, filtered: bool = True) -> None:
+        self.filtered = filtered
         self.drift_m_per_sqrt_s = drift_m_per_sqrt_s
         self.gate_sigma = gate_sigma
         self.gate_min_m = gate_min_m
@@ -62,9 +64,11 @@ class BiasEstimator:
         """Fold in one visual position (relative to the anchor) taken when the EKF read `ekf_ne`."""
         z = np.asarray(ekf_ne, dtype=float) - np.asarray(visual_ne, dtype=float)
         meas_var_m2 = max(meas_var_m2, 1e-6)
-        if self.bias is None:
+        if self.bias is None or not self.filtered:
+            innov_m = 0.0 if self.bias is None else float(np.hypot(*(z - self.bias)))
+            first = self.bias is None
             self.bias, self.var_m2, self.t_update, self.t_fix, self.rejects = z, meas_var_m2, t, t, 0
-            return GateResult(True, 0.0, math.inf, True)
+            return GateResult(True, innov_m, math.inf, first)
         self._predict(t)
         innov = z - self.bias
         dist = float(np.hypot(innov[0], innov[1]))

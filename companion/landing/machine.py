@@ -63,8 +63,6 @@ LANDING_START_SPEED_M_S = 0.5
 FIRST_FIX_GRACE_S = 5.0
 #: within this fraction of its maximum a rangefinder may lose the ground (long range, dark or wet ground)
 RANGE_REACH_FRACTION = 0.9
-#: an EKF position step larger than this beyond what its velocity explains is a jump, not a movement (m)
-EKF_JUMP_M = 0.5
 #: height gain of the approach to the touchdown gate height (1/s): it tapers the descent so that the
 #: vehicle's vertical lag does not carry it through the gate into the blind zone below
 GATE_APPROACH_KP = 2.0
@@ -79,7 +77,8 @@ class LandingMachine:
         self.entered_at = 0.0
         self.teach: TeachSummary | None = None
         self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
-                                  reject_limit=cfg.safety.gate_reject_limit)
+                                  reject_limit=cfg.safety.gate_reject_limit,
+                                  filtered=cfg.safety.fix_filter == "kalman")
         self.pc = PositionController(cfg.control)
         self.history: list[Transition] = []
         self._reset_landing()
@@ -104,6 +103,7 @@ class LandingMachine:
         self.rtl_armed = False
         self.last_gate: GateResult | None = None
         self.last_vision_kf = -1
+        self._target_kf: KeyframeInfo | None = None  # the keyframe of the newest accepted fix
         self.last_consensus = 0.0
         self.fresh_fix = False
         self.pc.reset()
@@ -115,8 +115,15 @@ class LandingMachine:
 
     # ---- queries --------------------------------------------------------------------------------
     def target(self) -> F64:
+        """Where the landing steers (relative to the anchor): the takeoff point, or with control.target =
+        keyframe the nadir point of the keyframe the last accepted fix matched (the takeoff point before)."""
         t = self.teach
-        return np.zeros(2) if t is None else np.array([t.target_n, t.target_e])
+        if t is None:
+            return np.zeros(2)
+        kf = self._target_kf
+        if self.cfg.control.target == "keyframe" and kf is not None:
+            return np.array([kf.anchor_n, kf.anchor_e])
+        return np.array([t.target_n, t.target_e])
 
     def position_estimate(self) -> F64 | None:
         """Estimated position relative to the anchor (NED, m), or None before a fix."""
@@ -132,7 +139,8 @@ class LandingMachine:
             return None
         kfs = self.teach.keyframes
         pos = self.position_estimate()
-        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h))
+        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h)) \
+            if self.cfg.vision.keyframe_choice == "overlap" else [self.teach.below(h)]
         fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
         preds: list[tuple[float, float] | None] = []
         for j in order:
@@ -159,7 +167,7 @@ class LandingMachine:
             return
         jump = ne - (p0 + 0.5 * (v0 + vel) * dt)
         size = float(np.hypot(*jump))
-        if size > EKF_JUMP_M:
+        if 0.0 < self.cfg.safety.ekf_jump_m < size:
             self.bias.shift(jump)
             out.messages.append((Severity.WARNING, f"PL EKF position jumped {size:.1f} m: estimate held"))
 
@@ -255,6 +263,8 @@ class LandingMachine:
         self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
         self.fresh_fix = self.last_gate.accepted
         self._descent_keyframe(res, kf, visual, out)
+        if self.fresh_fix:
+            self._target_kf = kf
         out.info["innovation_m"] = self.last_gate.innovation_m
         out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
         out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
@@ -479,7 +489,8 @@ class LandingMachine:
         """View lost: N frames in a row without consensus AND no accepted fix for recently_lost_s.
         Brief dropouts on hard ground while the estimate is fresh do not make the vehicle climb."""
         sf = self.cfg.safety
-        fresh = self.bias.judgement(self._now, sf.recently_lost_s, sf.fix_timeout_s) is Judgement.FOUND
+        fresh = sf.recovery_hold_fresh and \
+            self.bias.judgement(self._now, sf.recently_lost_s, sf.fix_timeout_s) is Judgement.FOUND
         if self.bad_frames >= sf.recovery_frames and not fresh:
             if self.recovery_attempts < self.cfg.safety.recovery_max_attempts:
                 return Event.CONSENSUS_LOST, f"{self.bad_frames} frames"
@@ -558,6 +569,9 @@ class LandingMachine:
             # from ever seeing the touchdown, and the vehicle would sit armed with its motors running.
             self.pc.reset()
             out.setpoint = Setpoint(0.0, 0.0, down)
+            return None, ""
+        if c.final_descent_hold == "none":
+            out.setpoint = Setpoint(0.0, 0.0, down)  # straight down on the autopilot's velocity loop
             return None, ""
         err = self.target() - pos
         vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))

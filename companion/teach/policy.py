@@ -77,7 +77,7 @@ class KeyframePolicy:
             return Decision(False, "below the lowest height")
         if self.next_level < len(self.levels) and height_m >= self.levels[self.next_level]:
             return self._take(height_m, north, east, f"level {self.levels[self.next_level]:.2f} m")
-        if self.last_ne is not None and height_m > c.min_height_m:
+        if c.fov_shift_fraction > 0.0 and self.last_ne is not None and height_m > c.min_height_m:
             footprint = max(height_m, 0.1) * self.tan_half_fov
             shift = math.hypot(north - self.last_ne[0], east - self.last_ne[1])
             if shift > c.fov_shift_fraction * footprint:

@@ -28,7 +28,7 @@ from companion.vision.features import (
     prediction_gate,
     self_similarity,
 )
-from companion.vision.ground import ground_points
+from companion.vision.ground import ground_points, ground_points_small_angle
 from companion.vision.rigid import RigidFit, ransac_rigid
 from companion.vision.tilt import refine_tilt
 from companion.vision.undistort import Undistorter
@@ -148,6 +148,7 @@ class Localizer:
         self.cfg = cfg
         self.undistorter = Undistorter(camera, cfg.virtual_width_px, cfg.virtual_height_px, cfg.virtual_fov_deg)
         self.focal_px = float(np.asarray(self.undistorter.K)[0, 0])
+        self._principal = np.asarray(self.undistorter.K, dtype=np.float64)[:2, 2]
         mask = self._orb_mask()
         self._orb = OrbExtractor(cfg, mask)
         raw_valid = np.asarray(camera.valid_mask(), dtype=bool)
@@ -201,6 +202,9 @@ class Localizer:
             return np.zeros((0, 3), np.float32), np.zeros((0, 2)), np.zeros(0, bool)
         rays = np.asarray(self.undistorter.rays(px.astype(np.float64)), dtype=np.float64)
         ground, valid = ground_points(rays, roll, pitch, height_m)
+        if self.cfg.projection == "small_angle":  # the thesis' form, on the points the exact one keeps
+            ground = np.where(valid[:, None], ground_points_small_angle(
+                px.astype(np.float64) - self._principal, self.focal_px, roll, pitch, height_m), np.nan)
         return rays.astype(np.float32), ground, valid
 
     def describe(self, image: NDArray[np.uint8], roll: float, pitch: float, height_m: float) -> GroundFeatures:
@@ -310,7 +314,7 @@ class Localizer:
             return NoFix(t, NoFixReason.NO_CONSENSUS, keyframe_index, matches, detail="no hypothesis")
         inl = fit.n_inliers
         consensus = inl / matches if matches else 0.0
-        if fit.alt_support >= max(cfg.ambiguity_ratio * fit.best_support, cfg.min_inliers):
+        if cfg.ambiguity_checks and fit.alt_support >= max(cfg.ambiguity_ratio * fit.best_support, cfg.min_inliers):
             return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, matches, inl, consensus,
                          detail=f"runner-up {fit.alt_support} vs {fit.best_support} at "
                                 f"{np.linalg.norm(fit.alt_t - fit.t):.2f} m")
@@ -345,7 +349,8 @@ class Localizer:
                                   prior_rad=math.radians(self.cfg.tilt_prior_deg),
                                   sigma_floor_m=0.5 * height_m / self.focal_px)
             res = self.judge(fit, n, height_m, t, keyframe_index)
-        if isinstance(res, NoFix) and res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
+        if self.cfg.ambiguity_checks and isinstance(res, NoFix) and \
+                res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
             why = self.repetition_problem(m, keyframe)
             if why:
                 return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, n, res.inliers, res.consensus,
