@@ -303,3 +303,35 @@ def test_field_scene_is_seeded_and_switchable(fisheye) -> None:
     assert {"pilot", "car", "bench", "kerb", "step"} <= set(w2.boxes)
     pn, pe = w2.boxes["pilot"].north, w2.boxes["pilot"].east
     assert 3.0 <= math.hypot(pn, pe) <= 10.0 + 0.05
+
+
+def test_stones_stand_out_of_the_ground_by_their_height() -> None:
+    w = _lawn()
+    FieldScene.from_seed(7, w, light=False, objects=False, people=False, downwash=False)
+    stones = [b for name, b in w.boxes.items() if name.startswith("stone-")]
+    assert 1 <= len(stones) <= 2
+    for s in stones:
+        assert 0.08 <= s.length_m <= 0.3 and 0.03 <= s.height_m <= 0.10
+        assert 0.8 <= math.hypot(s.north, s.east) <= 6.0
+        on = w.height_at(s.north, s.east) - w.plane_height(s.north, s.east)
+        assert on == pytest.approx(s.height_m, abs=1e-9)  # the rangefinder over a stone reads it short
+
+
+def test_objects_stand_in_3d_and_the_pilot_sways_facing_the_vehicle() -> None:
+    w = _lawn()
+    FieldScene.from_seed(8, w, light=False, relief=False, people=False, downwash=False)
+    car, bench = w.boxes["car"], w.boxes["bench"]
+    assert 7.0 <= math.hypot(car.north, car.east) <= 15.0 and 1.4 <= car.height_m <= 1.6
+    assert w.height_at(car.north, car.east) == pytest.approx(car.height_m)  # solid, not painted on
+    assert 3.5 <= math.hypot(bench.north, bench.east) <= 10.0
+    w2 = _lawn()
+    ppl = People(pilot_ne=(5.0, 0.0), walkers=[])
+    ppl.install(w2)
+    ppl.move(w2, 0.0, (0.0, 0.0))
+    p0 = (w2.boxes["pilot"].north, w2.boxes["pilot"].east)
+    ppl.move(w2, 1.0, (0.0, 0.0))  # a quarter of the 0.25 Hz sway: 2 cm toward the vehicle
+    p1 = (w2.boxes["pilot"].north, w2.boxes["pilot"].east)
+    assert p0 == pytest.approx((5.0, 0.0)) and w2.boxes["pilot"].yaw_deg == pytest.approx(180.0)
+    assert p1 == pytest.approx((5.0 - 0.02, 0.0), abs=1e-9)
+    ppl.move(w2, 0.0, (5.0, 5.0))  # the vehicle moved: the pilot turns to face it
+    assert w2.boxes["pilot"].yaw_deg == pytest.approx(90.0)

@@ -183,3 +183,28 @@ def test_two_short_flights_through_the_experiment_runner(tmp_path: Path) -> None
     assert all(r["profile"] == "field" for r in results)
     report = hardware_check.analyse(results, tmp_path / "out")
     assert report.top["patio"]["replica_flights"] == 1 and report.top["patio"]["thesis_hardware_mean_cm"] == 38.0
+
+
+def test_camera_latency_shifts_an_uncompensated_fix_by_speed_times_latency() -> None:
+    """With a 100 ms camera latency at 3 m/s, the app pairs a frame with the EKF position of its exposure,
+    0.3 m back; with camera.time_align off (the thesis) it takes the newest, and its fix is 0.3 m off."""
+    from companion.app.core import App
+    from companion.app.history import VehicleHistory
+    from companion.types import Attitude, FlightMode, Frame, Ned, VehicleState
+
+    def state(t: float) -> VehicleState:
+        return VehicleState(t, True, True, FlightMode.GUIDED, Ned(t, 3.0 * t, 0.0, -5.0), Ned(t, 3.0, 0.0, 0.0),
+                            Attitude(t, 0.0, 0.0, 0.0))
+
+    frame = Frame(2.0, np.zeros((2, 2), np.uint8), 1)  # stamped on arrival, exposed 0.1 s earlier
+    for align, lag in ((True, 0.3), (False, 0.0)):
+        app = object.__new__(App)
+        app.cfg = Config().model_copy(update={"camera": Config().camera.model_copy(
+            update={"latency_s": 0.1, "time_align": align})})
+        app.history = VehicleHistory()
+        for i in range(41):
+            app.history.add(state(0.05 * i))
+        now = state(2.0)
+        past, h = app._at_exposure(frame, now, 5.0)
+        assert now.position.north - past.position.north == pytest.approx(lag, abs=1e-9)
+        assert h == pytest.approx(5.0)
