@@ -140,10 +140,17 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
         "(Lensagon BF10M19828S118C, 185°) at 15 Hz, an SF30 rangefinder (0.2 m minimum), velocity commands at "
         "15 Hz, a Jetson TX2-class core for the charged compute time; the X-Star Premium's mass and propellers "
         "are not in the text, the field profile's ranges (1.5 kg, 8-15 in propellers) stand in for them.",
+        "Where the replica lands far better than the hardware did, docs/world.md ('What the hardware check "
+        "says') names the effects believed missing from the world.",
         f"Goal: the replica's mean within × {FACTOR:g} of the hardware mean in every environment: "
         + ("met." if summary["all_within_factor"] else "NOT met")
         + (f" (far better than the hardware in: {', '.join(far_better)})." if far_better else "."),
     ]
+    flown = [len(groups.get(f"{e.key}/{arm}", [])) for e in ENVIRONMENTS for arm in ARMS]
+    if flown and min(flown) < DEFAULT_TRIALS:
+        notes.insert(0, f"**Reduced run**: {min(flown)}–{max(flown)} flights per environment and arm, not "
+                        f"{DEFAULT_TRIALS} (`--trials`, or a run cut short: each flight's result is journalled as it "
+                        "lands); the means carry that much less weight.")
     thesis = ("| Method | Environment | Trials | Accuracy (cm) | Std (cm) | Wind (m/s) | Max gust (m/s) |\n"
               "|---|---|---|---|---|---|---|\n" +
               "\n".join(f"| Precision Landing (hardware) | {e.thesis_name} | {e.thesis_trials} | {e.thesis_mean_cm:.0f} | "
