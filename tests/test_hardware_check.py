@@ -176,6 +176,7 @@ def test_two_short_flights_through_the_experiment_runner(tmp_path: Path) -> None
             cfg = {sec: dict(v) for sec, v in s.config.items()}
             cfg.setdefault("teach", {})["top_m"] = 3.0
             cfg.setdefault("control", {})["landing_start_height_m"] = 4.0
+            cfg.setdefault("safety", {})["recovery_max_attempts"] = 3  # the plumbing, not the landing, is tested
             short.append(replace(s, scenario=sc, config=cfg))
     results = run_specs(short, jobs=1, fn=run_spec, stream=io.StringIO())
     assert [r["group"] for r in results] == ["patio/replica", "patio/default"]
