@@ -120,7 +120,8 @@ def test_plan_flies_both_arms_on_the_same_seeds_and_table_4_1_in_the_ideal_world
     field = [s for s in specs if s.group != hardware_check.IDEAL_GROUP]
     ideal = [s for s in specs if s.group == hardware_check.IDEAL_GROUP]
     assert len(field) == 2 * 2 * len(ENVIRONMENTS) and len(ideal) == 2
-    assert {s.profile for s in field} == {"field"} and {s.profile for s in ideal} == {"ideal"}
+    assert {s.profile for s in field} == {s.scenario.profile for s in field} == {"field"}
+    assert {s.profile for s in ideal} == {s.scenario.profile for s in ideal} == {"ideal"}
     for key in ENV_KEYS:
         rep = sorted(s.scenario.seed for s in field if s.group == f"{key}/replica")
         dflt = sorted(s.scenario.seed for s in field if s.group == f"{key}/default")

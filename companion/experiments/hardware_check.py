@@ -61,13 +61,14 @@ def plan(trials: int, out: Path, data: Path | None = None) -> list[TrialSpec]:
     specs: list[TrialSpec] = []
     for i in range(trials):  # trial-major: a run cut short still has every environment and arm
         for env in ENVIRONMENTS:
-            sc = environments.scenario(env, i, d)
+            sc = replace(environments.scenario(env, i, d), profile="field")
             for arm in ARMS:
                 specs.append(TrialSpec(NAME, f"{env.key}/{arm}", i, sc, str(out / NAME / env.key / arm / f"trial_{i:03d}"),
                                        config=rep if arm == "replica" else {}, baseline=False, profile="field",
                                        tags={"environment": env.key, "arm": arm, "path": sc.path}))
     for s in sim_offsets.plan(min(trials, len(sim_offsets.THESIS_ROWS)), out / NAME / IDEAL_GROUP, data):
-        specs.insert(0, replace(s, experiment=NAME, group=IDEAL_GROUP, config=_merge(rep, sim_offsets.CONFIG),
+        specs.insert(0, replace(s, experiment=NAME, group=IDEAL_GROUP, scenario=replace(s.scenario, profile="ideal"),
+                                config=_merge(rep, sim_offsets.CONFIG),
                              baseline=False, profile="ideal", tags={**s.tags, "arm": "replica"}))
     return specs
 
@@ -148,7 +149,8 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
     ]
     flown = [len(groups.get(f"{e.key}/{arm}", [])) for e in ENVIRONMENTS for arm in ARMS]
     if flown and min(flown) < DEFAULT_TRIALS:
-        notes.insert(0, f"**Reduced run**: {min(flown)}–{max(flown)} flights per environment and arm, not "
+        span = f"{min(flown)}" if min(flown) == max(flown) else f"{min(flown)}–{max(flown)}"
+        notes.insert(0, f"**Reduced run**: {span} flights per environment and arm, not "
                         f"{DEFAULT_TRIALS} (`--trials`, or a run cut short: each flight's result is journalled as it "
                         "lands); the means carry that much less weight.")
     thesis = ("| Method | Environment | Trials | Accuracy (cm) | Std (cm) | Wind (m/s) | Max gust (m/s) |\n"
