@@ -134,7 +134,7 @@ def test_plan_flies_both_arms_on_the_same_seeds_and_table_4_1_in_the_ideal_world
 
 def test_cli_json_has_per_environment_means_and_results_md_gets_its_section(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    import companion.cli_experiment as cli_experiment
+    import companion.cli.experiment as cli_experiment
 
     monkeypatch.setattr(cli_experiment, "run_specs", lambda specs, **kw: run_specs(specs, fn=fake_flight, **kw))
     docs = tmp_path / "docs"
