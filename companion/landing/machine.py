@@ -36,7 +36,7 @@ from companion.landing.table import (
     table_markdown,
 )
 from companion.landing.touchdown import Touchdown
-from companion.teach.model import TeachSummary
+from companion.teach.model import KeyframeInfo, TeachSummary
 from companion.types import FlightMode, LandingTarget, Severity
 
 F64 = NDArray[np.float64]
@@ -66,7 +66,8 @@ class LandingMachine(Touchdown):
         self.entered_at = 0.0
         self.teach: TeachSummary | None = None
         self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
-                                  reject_limit=cfg.safety.gate_reject_limit)
+                                  reject_limit=cfg.safety.gate_reject_limit,
+                                  filtered=cfg.safety.fix_filter == "kalman")
         self.pc = PositionController(cfg.control)
         self.history: list[Transition] = []
         self._reset_landing()
@@ -91,6 +92,7 @@ class LandingMachine(Touchdown):
         self.rtl_armed = False
         self.last_gate: GateResult | None = None
         self.last_vision_kf = -1
+        self._target_kf: KeyframeInfo | None = None  # the keyframe of the newest accepted fix
         self.last_consensus = 0.0
         self.fresh_fix = False
         self.pc.reset()
@@ -352,7 +354,8 @@ class LandingMachine(Touchdown):
         """View lost: N frames in a row without consensus AND no accepted fix for recently_lost_s.
         Brief dropouts on hard ground while the estimate is fresh do not make the vehicle climb."""
         sf = self.cfg.safety
-        fresh = self.bias.judgement(self._now, sf.recently_lost_s, sf.fix_timeout_s) is Judgement.FOUND
+        fresh = sf.recovery_hold_fresh and \
+            self.bias.judgement(self._now, sf.recently_lost_s, sf.fix_timeout_s) is Judgement.FOUND
         if self.bad_frames >= sf.recovery_frames and not fresh:
             if self.recovery_attempts < self.cfg.safety.recovery_max_attempts:
                 return Event.CONSENSUS_LOST, f"{self.bad_frames} frames"

@@ -20,9 +20,6 @@ from companion.types import Fix, NoFix, Severity, VehicleState
 
 F64 = NDArray[np.float64]
 
-#: an EKF position step larger than this beyond what its velocity explains is a jump, not a movement (m)
-EKF_JUMP_M = 0.5
-
 
 class Sighting:
     """Where the machine believes the vehicle is, from the keyframes' fixes and the EKF."""
@@ -40,11 +37,19 @@ class Sighting:
     _height: float | None
     _ekf_ne: F64 | None
     _ekf_prev: tuple[float, F64, F64] | None
+    _target_kf: KeyframeInfo | None
 
     def target(self) -> F64:
-        """The takeoff point relative to the anchor (NED, m)."""
+        """Where the landing steers (relative to the anchor, NED, m): the takeoff point, or with
+        control.target = keyframe the nadir point of the keyframe the last accepted fix matched (the
+        takeoff point before)."""
         t = self.teach
-        return np.zeros(2) if t is None else np.array([t.target_n, t.target_e])
+        if t is None:
+            return np.zeros(2)
+        kf = self._target_kf
+        if self.cfg.control.target == "keyframe" and kf is not None:
+            return np.array([kf.anchor_n, kf.anchor_e])
+        return np.array([t.target_n, t.target_e])
 
     def position_estimate(self) -> F64 | None:
         """Estimated position relative to the anchor (NED, m), or None before a fix."""
@@ -60,7 +65,8 @@ class Sighting:
             return None
         kfs = self.teach.keyframes
         pos = self.position_estimate()
-        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h))
+        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h)) \
+            if self.cfg.vision.keyframe_choice == "overlap" else [self.teach.below(h)]
         fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
         preds: list[tuple[float, float] | None] = []
         for j in order:
@@ -86,7 +92,7 @@ class Sighting:
             return
         jump = ne - (p0 + 0.5 * (v0 + vel) * dt)
         size = float(np.hypot(*jump))
-        if size > EKF_JUMP_M:
+        if 0.0 < self.cfg.safety.ekf_jump_m < size:
             self.bias.shift(jump)
             out.messages.append((Severity.WARNING, f"PL EKF position jumped {size:.1f} m: estimate held"))
 
@@ -115,6 +121,8 @@ class Sighting:
         self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
         self.fresh_fix = self.last_gate.accepted
         self._descent_keyframe(res, kf, visual, out)
+        if self.fresh_fix:
+            self._target_kf = kf
         out.info["innovation_m"] = self.last_gate.innovation_m
         out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
         out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"

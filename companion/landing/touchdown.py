@@ -70,6 +70,9 @@ class Touchdown(Sighting):
             self.pc.reset()
             out.setpoint = Setpoint(0.0, 0.0, down)
             return None, ""
+        if c.final_descent_hold == "none":
+            out.setpoint = Setpoint(0.0, 0.0, down)  # straight down on the autopilot's velocity loop
+            return None, ""
         err = self.target() - pos
         vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))
         dt = 0.0 if self._final_t is None else max(0.0, inp.now - self._final_t)
