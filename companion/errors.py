@@ -53,6 +53,11 @@ class DataMissing(CompanionError):
     """A texture folder or file the experiment needs is not there."""
 
 
+class UnhandledEvent(RuntimeError):
+    """The landing machine met a (state, event) pair its transition table has no row for (a programming
+    error: every landing behaviour is a row of companion.landing.table)."""
+
+
 class UnsupportedModeError(ValueError):
     """The autopilot has no mode for this FlightMode (a programming error, hence a ValueError)."""
 

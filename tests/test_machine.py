@@ -91,7 +91,7 @@ def drive(row: Row) -> tuple[LandingMachine, list]:
     elif e is Event.RESUMED:
         m.set_teach(teach())
         outs.append(m.step(inp(t, vehicle=vs(t, mode=FlightMode.AUTO))))
-        assert m.state is S.PASSIVE
+        assert m.state is S.PASSIVE or row.state is not S.IDLE
     elif e is Event.DISARMED:
         outs.append(m.step(inp(t, h=0.2, vehicle=vs(t, armed=False, in_air=False, h=0.2))))
     elif e is Event.TEACH_DONE:
@@ -108,7 +108,7 @@ def drive(row: Row) -> tuple[LandingMachine, list]:
         outs.append(m.step(inp(t, vision=fix(t))))
     elif e is Event.HOLD_HEIGHT_REACHED:
         outs.append(m.step(inp(t, h=1.0, vision=fix(t, kf=3, h=1.0))))
-    elif e in (Event.CONSENSUS_LOST, Event.RECOVERY_EXHAUSTED) and row.state is not S.RECOVERY_CLIMB:
+    elif e is Event.CONSENSUS_LOST or (e is Event.RECOVERY_EXHAUSTED and row.state is not S.RECOVERY_CLIMB):
         if e is Event.RECOVERY_EXHAUSTED:
             m.recovery_attempts = CFG.safety.recovery_max_attempts
         h = 1.0 if row.state is S.HOLD_1M else 5.0
@@ -177,6 +177,37 @@ def test_table_is_unique_and_complete() -> None:
         for e in (Event.PILOT_OVERRIDE, Event.STALE_SENSOR, Event.GEOFENCE, Event.ABORT_COMMAND):
             assert (s, e) in keys
     assert {r.state for r in TRANSITIONS} == set(LandingState)
+
+
+@pytest.mark.parametrize("state", list(LandingState), ids=lambda s: s.value)
+def test_table_walk_every_event_in_every_state(state: LandingState) -> None:
+    """Walk the table: each state gets the stimulus of every event. Whatever the machine does must be a
+    row: a (state, event) pair it reacts to outside the table raises UnhandledEvent (the suite's machines
+    are strict), and every transition it makes is the table's, action included."""
+    rows = {(r.state, r.event): r for r in TRANSITIONS}
+    for e in Event:
+        m, outs = drive(Row(state, e, "", state, Action.NONE))
+        assert m.strict
+        for o in outs:
+            assert "unhandled" not in o.info
+            tr = o.transition
+            if tr is not None:
+                row = rows.get((tr.prev, tr.event))
+                assert row is not None and (row.next, row.action) == (tr.next, tr.action), (state, e, tr)
+
+
+def test_an_event_outside_the_table_is_an_error() -> None:
+    """The walk can fail: a pair with no row raises in a strict machine and is reported in flight."""
+    from companion.errors import UnhandledEvent
+    from companion.landing.steps import Outputs
+
+    m = machine_in(S.LANDED)
+    with pytest.raises(UnhandledEvent, match="FIX_ACQUIRED"):
+        m._switch(Event.FIX_ACQUIRED, "", 100.0, Outputs(state=m.state))
+    m.strict = False
+    out = Outputs(state=m.state)
+    m._switch(Event.FIX_ACQUIRED, "", 100.0, out)
+    assert m.state is S.LANDED and "FIX_ACQUIRED" in out.info["unhandled"]
 
 
 def test_pilot_override_releases_without_mode_change_within_one_frame() -> None:

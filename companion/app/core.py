@@ -298,7 +298,8 @@ class App:
         t_vis, vs_x, h_x = 0.0, vs, h
         try:
             if frame is not None and frame.image is not None and vs is not None:
-                vs_x, h_x = self._at_exposure(frame, vs, h)
+                vs_x, h_x = self.history.at_exposure(vs, h, frame.t - self.cfg.camera.latency_s) \
+                    if self.cfg.camera.time_align else (vs, h)
                 await self.keeper.step(frame, vs_x, h_x, self.range)
                 vision, t_vis = await self._vision_step(frame, vs_x, h_x)
                 vision_ne = (vs_x.position.north, vs_x.position.east)
@@ -382,17 +383,6 @@ class App:
                 self.liveness.beat()
             await asyncio.wait({task}, timeout=0.2)
         self.texts.say(Severity.INFO, "PL teach chain ready: landing goes on")
-
-    def _at_exposure(self, frame: Frame, vs: VehicleState, h: float | None) -> tuple[VehicleState, float | None]:
-        """The vehicle and its height as they were when the frame was exposed (camera.latency_s before
-        its stamp): the attitude that projects it, the EKF position the fix is compared with."""
-        if not self.cfg.camera.time_align:
-            return vs, h  # the newest telemetry, as a frame callback without a history sees it
-        t = frame.t - self.cfg.camera.latency_s
-        past = self.history.at(vs, t)
-        if past is vs or h is None:
-            return past, h
-        return past, h + (vs.position.down - past.position.down)  # higher then if it has sunk since
 
     def _height(self, vs: VehicleState) -> float | None:
         """Height above the takeoff plane: the rangefinder's while it sees the takeoff plane, else (a

@@ -88,3 +88,12 @@ class VehicleHistory:
         return replace(vs, position=pos if isinstance(pos, Ned) else vs.position,
                        velocity=vel if isinstance(vel, Ned) else vs.velocity,
                        attitude=att if isinstance(att, Attitude) else vs.attitude)
+
+    def at_exposure(self, vs: VehicleState, h: float | None, exposure_t: float) \
+            -> tuple[VehicleState, float | None]:
+        """The vehicle and its height as they were at a frame's exposure: the attitude that projects the
+        frame, the EKF position its fix is compared with; the height is raised by what it sank since."""
+        past = self.at(vs, exposure_t)
+        if past is vs or h is None:
+            return past, h
+        return past, h + (vs.position.down - past.position.down)

@@ -81,24 +81,7 @@ def run(args: argparse.Namespace) -> int:
     except (CompanionError, ValueError, OSError) as e:
         print(f"experiment: {e}", file=sys.stderr)
         return 1
-    reports: dict[str, Report] = {}
-    for n in names:
-        rep = _module(n).analyse(results[n], out / n)
-        rep.command = _command(n, trials)
-        write_report(rep, out / n)
-        reports[n] = rep
-        print(f"\n## {rep.title}\n\n{markdown_table(rep.columns, rep.rows)}\n")
-        for note in rep.notes:
-            print(note)
-        print(f"(tables, CSV and plots in {out / n})")
-    if "safety" in reports:
-        from companion.experiments.safety import write_doc
-
-        print(f"\nwrote {write_doc(reports['safety'], Path(args.docs), wall)}")
-    if "hardware-check" in reports:
-        from companion.experiments.results_doc import write_section
-
-        print(f"\nwrote {write_section(reports['hardware-check'], Path(args.docs), out / 'hardware-check', wall)}")
+    reports = _report(names, results, out, trials, args, wall)
     flights = sum(len(v) for n, v in results.items() if not (n == "lens" and "environments" in results))
     # a re-seen flight carries the per-lens results (a dict); every flight's own "lens" names its camera
     resees = sum(isinstance(r.get("lens"), dict) for r in results.get("environments", results.get("lens", [])))
@@ -117,6 +100,30 @@ def run(args: argparse.Namespace) -> int:
         payload["wall_time_s"] = round(wall, 1)
         print(json_line(payload))
     return 0
+
+
+def _report(names: list[str], results: dict[str, list[dict[str, Any]]], out: Path, trials: int | None,
+            args: argparse.Namespace, wall: float) -> dict[str, Report]:
+    """Analyse each experiment's flights, print its table and notes, write its files and doc sections."""
+    reports: dict[str, Report] = {}
+    for n in names:
+        rep = _module(n).analyse(results[n], out / n)
+        rep.command = _command(n, trials)
+        write_report(rep, out / n)
+        reports[n] = rep
+        print(f"\n## {rep.title}\n\n{markdown_table(rep.columns, rep.rows)}\n")
+        for note in rep.notes:
+            print(note)
+        print(f"(tables, CSV and plots in {out / n})")
+    if "safety" in reports:
+        from companion.experiments.safety import write_doc
+
+        print(f"\nwrote {write_doc(reports['safety'], Path(args.docs), wall)}")
+    if "hardware-check" in reports:
+        from companion.experiments.results_doc import write_section
+
+        print(f"\nwrote {write_section(reports['hardware-check'], Path(args.docs), out / 'hardware-check', wall)}")
+    return reports
 
 
 def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Namespace) -> dict[str, list[dict[str, Any]]]:

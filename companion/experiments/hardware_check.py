@@ -87,6 +87,21 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
             "replica fallbacks", "replica climbs / flight", "thesis hardware mean ± std (cm, n)", "AirSim (cm)",
             "replica / hardware", f"within × {FACTOR:g}", "default landed", "default mean ± std (cm)",
             "default fallbacks"]
+    rows, top, far_better = _environment_rows(groups)
+    rows.append(_ideal_row(groups, top))
+    summary: dict[str, Any] = {**top, "all_within_factor": all(top[e.key]["within_factor"] for e in ENVIRONMENTS),
+                               "far_better_than_hardware": far_better}
+    tcols, trows = _trial_rows(results)
+    report = Report(NAME, TITLE, cols, rows, summary, tcols, trows, [], _notes(summary, far_better, groups),
+                    _thesis_table())
+    report.top = top
+    return report
+
+
+def _environment_rows(groups: dict[str, list[dict[str, Any]]]) \
+        -> tuple[list[list[Any]], dict[str, Any], list[str]]:
+    """One row per Table 4.2 environment (replica and default beside the hardware), the summary per
+    environment, and the environments where the replica lands far better than the hardware did."""
     rows: list[list[Any]] = []
     top: dict[str, Any] = {}
     far_better: list[str] = []
@@ -108,23 +123,35 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
                         "airsim_mean_cm": AIRSIM_MEAN_CM, "default_mean_cm": d_mean, "default_std_cm": 100 * std(d_e),
                         "default_landed": len(d_e), "default_fallbacks": _fallbacks(d_rs),
                         "ratio_to_hardware": ratio, "within_factor": within}
+    return rows, top, far_better
+
+
+def _ideal_row(groups: dict[str, list[dict[str, Any]]], top: dict[str, Any]) -> list[Any]:
+    """The replica under Table 4.1's conditions beside AirSim's figure (adds its summary to top)."""
     ideal = groups.get(IDEAL_GROUP, [])
     i_e = errors(ideal)
     top["table_4_1"] = {"replica_mean_cm": 100 * mean(i_e), "replica_std_cm": 100 * std(i_e),
                         "replica_landed": len(i_e), "replica_flights": len(ideal), "replica_fallbacks": _fallbacks(ideal),
                         "airsim_mean_cm": AIRSIM_MEAN_CM}
-    rows.append(["Table 4.1 conditions (ideal world, calm)", "0/0", len(ideal), len(i_e),
-                 f"{fmt(100 * mean(i_e), 1)} ± {fmt(100 * std(i_e), 1)}", _fallbacks(ideal), _climbs(ideal),
-                 "–", AIRSIM_MEAN_CM, 100 * mean(i_e) / AIRSIM_MEAN_CM if i_e else math.nan,
-                 bool(i_e) and 1 / FACTOR <= 100 * mean(i_e) / AIRSIM_MEAN_CM <= FACTOR, "–", "–", "–"])
-    summary: dict[str, Any] = {**top, "all_within_factor": all(top[e.key]["within_factor"] for e in ENVIRONMENTS),
-                               "far_better_than_hardware": far_better}
+    return ["Table 4.1 conditions (ideal world, calm)", "0/0", len(ideal), len(i_e),
+            f"{fmt(100 * mean(i_e), 1)} ± {fmt(100 * std(i_e), 1)}", _fallbacks(ideal), _climbs(ideal),
+            "–", AIRSIM_MEAN_CM, 100 * mean(i_e) / AIRSIM_MEAN_CM if i_e else math.nan,
+            bool(i_e) and 1 / FACTOR <= 100 * mean(i_e) / AIRSIM_MEAN_CM <= FACTOR, "–", "–", "–"]
+
+
+def _trial_rows(results: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
+    """Per-flight columns and rows."""
     tcols = ["group", "trial", "seed", "path", "wind", "gust", "error (m)", "success", "recovery climbs",
              "landing NoFix %", "states", "wall (s)"]
     trows = [[r["group"], r["index"], r.get("seed"), r.get("path"), r.get("wind_m_s"), r.get("gust_m_s"),
               r.get("landing_error_m"), r.get("success"), r.get("states", []).count("RECOVERY_CLIMB"),
               r.get("landing_failed_pct"), ">".join(s[:4] for s in r.get("states", [])), r.get("trial_wall_s")]
              for r in results]
+    return tcols, trows
+
+
+def _notes(summary: dict[str, Any], far_better: list[str], groups: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """What the table's arms are, what the world stands in for, and whether the goal is met."""
     notes = [
         "Replica: the shipped `thesis` configuration (`--config thesis`; every key and why in "
         "companion/assets/configs/thesis.toml): ORB at OpenCV's defaults on the undistorted fisheye image, "
@@ -153,11 +180,13 @@ def analyse(results: list[dict[str, Any]], out: Path) -> Report:
         notes.insert(0, f"**Reduced run**: {span} flights per environment and arm, not "
                         f"{DEFAULT_TRIALS} (`--trials`, or a run cut short: each flight's result is journalled as it "
                         "lands); the means carry that much less weight.")
-    thesis = ("| Method | Environment | Trials | Accuracy (cm) | Std (cm) | Wind (m/s) | Max gust (m/s) |\n"
+    return notes
+
+
+def _thesis_table() -> str:
+    """The thesis' own figures (Table 4.2 hardware, Table 4.1 AirSim) as a markdown table."""
+    return ("| Method | Environment | Trials | Accuracy (cm) | Std (cm) | Wind (m/s) | Max gust (m/s) |\n"
               "|---|---|---|---|---|---|---|\n" +
               "\n".join(f"| Precision Landing (hardware) | {e.thesis_name} | {e.thesis_trials} | {e.thesis_mean_cm:.0f} | "
                         f"{e.thesis_std_cm:.0f} | {e.wind_m_s:g} | {e.gust_m_s:g} |" for e in ENVIRONMENTS) +
               f"\n| Precision Landing (AirSim, Table 4.1) | mountain scene | 5 | {AIRSIM_MEAN_CM:.0f} | – | 0 | 0 |")
-    report = Report(NAME, TITLE, cols, rows, summary, tcols, trows, [], notes, thesis)
-    report.top = top
-    return report

@@ -9,11 +9,13 @@ TRANSITIONS maps (state, event) to the next state and the action the app must ca
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
+from companion.errors import UnhandledEvent
 from companion.geometry import vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
@@ -55,6 +57,8 @@ LANDING_START_SPEED_M_S = 0.5
 #: before the first fix of a landing, the fix timeout is longer by this much (the first match is the
 #: hardest: highest, with the GPS offset still unknown) (s)
 FIRST_FIX_GRACE_S = 5.0
+#: environment variable that makes every machine strict (set by the test suite)
+STRICT_ENV = "COMPANION_STRICT_TABLE"
 
 
 class LandingMachine(Touchdown):
@@ -62,6 +66,8 @@ class LandingMachine(Touchdown):
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
+        #: an event the table has no row for raises UnhandledEvent (the tests); in flight it is reported
+        self.strict = os.environ.get(STRICT_ENV) == "1"
         self.state = S.IDLE
         self.entered_at = 0.0
         self.teach: TeachSummary | None = None
@@ -145,7 +151,11 @@ class LandingMachine(Touchdown):
     def _switch(self, event: Event, detail: str, now: float, out: Outputs) -> None:
         row = _TABLE.get((self.state, event))
         if row is None:
-            return  # not an event this state reacts to
+            text = f"{self.state.value} has no transition on {event.name}"
+            if self.strict:
+                raise UnhandledEvent(text)
+            out.info["unhandled"] = text  # flown on: the state keeps doing what it did
+            return
         tr = Transition(now, self.state, row.next, event, row.action, detail)
         self.state, self.entered_at = row.next, now
         if row.next is S.FINAL_DESCENT:

@@ -29,7 +29,7 @@ import numpy as np
 from companion.errors import SensorError
 from companion.geometry import r_world_body
 from companion.sim.autopilot import MissionItem, Truth, VehicleParams
-from companion.sim.field import FieldProfile, LensCamera, StreamClock, effect_rng, euler_zyx
+from companion.sim.field import FieldProfile, StreamClock, effect_rng, euler_zyx
 from companion.sim.render import Renderer
 from companion.sim.scenario import (
     LOGGED_HERE,
@@ -44,6 +44,7 @@ from companion.sim.scenario import (
     takeoff_path,
     vegetated,
 )
+from companion.sim.true_lens import LensCamera
 from companion.sim.vehicle import SimVehicle
 from companion.sim.wind import FieldWind, GpsDrift, Wind
 from companion.sim.world import World

@@ -21,6 +21,7 @@ import hashlib
 import json
 import math
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -35,6 +36,14 @@ BoolA = NDArray[np.bool_]
 #: Where named calibrations are looked up, in order (repo checkout first, then the package copy).
 _PACKAGE_CAMERAS = Path(__file__).resolve().parent.parent / "assets" / "cameras"
 _REPO_CAMERAS = Path(__file__).resolve().parent.parent.parent / "config" / "cameras"
+
+
+def pixel_mask(unproject: Callable[[F64], tuple[F64, BoolA]], width: int, height: int) -> BoolA:
+    """(H,W) True where a pixel centre unprojects to a valid ray (any camera's `unproject`)."""
+    vv, uu = np.mgrid[0:height, 0:width]
+    px = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
+    _, ok = unproject(px)
+    return ok.reshape(height, width)
 
 
 @runtime_checkable
@@ -97,10 +106,7 @@ class _Base:
     def valid_mask(self) -> BoolA:
         """(H,W) True where the pixel centre unprojects to a ray inside the lens' field of view."""
         if self._mask is None:
-            vv, uu = np.mgrid[0:self.height, 0:self.width]
-            px = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
-            _, ok = self.unproject(px)
-            self._mask = ok.reshape(self.height, self.width)
+            self._mask = pixel_mask(self.unproject, self.width, self.height)
         return self._mask.copy()
 
     def __repr__(self) -> str:

@@ -199,22 +199,55 @@ def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float
         raise ValueError("sample_size must be at least 2")
     if n < sample_size + 1:
         return None
-    rng = np.random.default_rng(seed)
+    found = _search(src, dst, threshold_m, np.random.default_rng(seed), confidence, min_inlier_ratio,
+                    max_iterations, sample_size, precheck)
+    if found.best_count < sample_size + 1:
+        return None
+    refined = _refine(src, dst, found.best_params, threshold_m, sample_size, refine_steps)
+    if refined is None:
+        return None
+    yaw, tvec = refined
+    residuals = np.linalg.norm(_rotate(yaw, src) + tvec - dst, axis=1)
+    inliers = residuals < threshold_m
+    if np.count_nonzero(inliers) < sample_size + 1:
+        return None
+    r_in = residuals[inliers]
+    rms = float(np.sqrt(np.mean(r_in ** 2)))
+    cov = rigid_covariance(src[inliers], yaw, r_in, sigma_floor_m)
+    alt_support, alt_t = _alternative(found, tvec, separation_m)
+    return RigidFit(yaw=yaw, t=tvec, inliers=inliers, residuals=residuals, rms_m=rms, cov=cov,
+                    hypotheses=found.drawn, best_support=found.best_count, alt_support=alt_support,
+                    alt_t=alt_t)
+
+
+@dataclass
+class _Search:
+    """What the hypothesis search found: the best (cos, sin, tx, ty), its inlier count, how many
+    hypotheses were drawn, and every hypothesis' translation and count (for the alternative)."""
+
+    best_params: tuple[float, float, float, float]
+    best_count: int
+    drawn: int
+    translations: list[F64]
+    counts: list[NDArray[np.intp]]
+
+
+def _search(src: F64, dst: F64, threshold_m: float, rng: np.random.Generator, confidence: float,
+            min_inlier_ratio: float, max_iterations: int, sample_size: int, precheck: bool) -> _Search:
+    """Batched RANSAC over minimal samples, with the adaptive stop (the count of draws shrinks as the
+    best inlier ratio grows); MSAC cost breaks ties between equal counts in favour of the tighter fit."""
+    n = src.shape[0]
     thr2 = threshold_m * threshold_m
     sx, sy = src[:, 0].astype(np.float32), src[:, 1].astype(np.float32)
     dx, dy = dst[:, 0].astype(np.float32), dst[:, 1].astype(np.float32)
     k_cap = min(max_iterations, iterations_needed(confidence, min_inlier_ratio, sample_size))
     k_needed = k_cap
-    drawn = 0
-    best_count = -1
     best_cost = math.inf
-    best_params: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-    all_t: list[F64] = []
-    all_count: list[NDArray[np.intp]] = []
-    while drawn < k_needed:
-        k = min(BATCH if drawn else FIRST_BATCH, k_needed - drawn)
+    out = _Search((1.0, 0.0, 0.0, 0.0), -1, 0, [], [])
+    while out.drawn < k_needed:
+        k = min(BATCH if out.drawn else FIRST_BATCH, k_needed - out.drawn)
         samples = _draw_samples(rng, n, k, sample_size)
-        drawn += k
+        out.drawn += k
         if precheck:
             keep = _scale_precheck(src, dst, samples, 2.0 * threshold_m, 2.0 * threshold_m)
             samples = samples[keep]
@@ -228,27 +261,27 @@ def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float
         ex = c32 * sx - s32 * sy + (t32[:, 0, None] - dx)
         ey = s32 * sx + c32 * sy + (t32[:, 1, None] - dy)
         d2 = ex * ex + ey * ey
-        inl = d2 < thr2
-        count = inl.sum(axis=1)
-        # MSAC cost breaks ties between equal counts in favour of the tighter fit.
+        count = (d2 < thr2).sum(axis=1)
         cost = np.minimum(d2, thr2).sum(axis=1)
-        all_t.append(t)
-        all_count.append(count)
-        order = np.lexsort((cost, -count))
-        i = int(order[0])
-        if count[i] > best_count or (count[i] == best_count and cost[i] < best_cost):
-            best_count = int(count[i])
+        out.translations.append(t)
+        out.counts.append(count)
+        i = int(np.lexsort((cost, -count))[0])
+        if count[i] > out.best_count or (count[i] == out.best_count and cost[i] < best_cost):
+            out.best_count = int(count[i])
             best_cost = float(cost[i])
-            best_params = (float(c[i]), float(s[i]), float(t[i, 0]), float(t[i, 1]))
-            w = best_count / n
+            out.best_params = (float(c[i]), float(s[i]), float(t[i, 0]), float(t[i, 1]))
+            w = out.best_count / n
             k_needed = min(k_cap, iterations_needed(confidence, max(w, min_inlier_ratio), sample_size))
-    if best_count < sample_size + 1:
-        return None
+    return out
 
-    c0, s0, tx0, ty0 = best_params
+
+def _refine(src: F64, dst: F64, params: tuple[float, float, float, float], threshold_m: float,
+            sample_size: int, refine_steps: int) -> tuple[float, F64] | None:
+    """Least-squares refits on the inliers until the inlier set stops changing; None if none is left."""
+    c0, s0, tx0, ty0 = params
     yaw = math.atan2(s0, c0)
     tvec = np.array([tx0, ty0])
-    inliers = np.zeros(n, dtype=bool)
+    inliers = np.zeros(src.shape[0], dtype=bool)
     for _ in range(max(refine_steps, 1)):
         res = np.linalg.norm(_rotate(yaw, src) + tvec - dst, axis=1)
         new_inliers = res < threshold_m
@@ -260,21 +293,16 @@ def _ransac(src: F64, dst: F64, threshold_m: float, seed: int, confidence: float
         yaw, tvec = procrustes_2d(src[inliers], dst[inliers])
     if not inliers.any():
         return None
-    residuals = np.linalg.norm(_rotate(yaw, src) + tvec - dst, axis=1)
-    inliers = residuals < threshold_m
-    if np.count_nonzero(inliers) < sample_size + 1:
-        return None
-    r_in = residuals[inliers]
-    rms = float(np.sqrt(np.mean(r_in ** 2)))
-    cov = rigid_covariance(src[inliers], yaw, r_in, sigma_floor_m)
+    return yaw, tvec
 
-    ts = np.concatenate(all_t)
-    counts = np.concatenate(all_count)
+
+def _alternative(found: _Search, tvec: F64, separation_m: float) -> tuple[int, F64]:
+    """The best-supported hypothesis whose translation lies farther than separation_m from the fit's:
+    its support and translation (0 and NaN when there is none). A strong one means an ambiguous match."""
+    ts = np.concatenate(found.translations)
+    counts = np.concatenate(found.counts)
     far = np.linalg.norm(ts - tvec, axis=1) > separation_m
-    if far.any():
-        j = int(np.argmax(np.where(far, counts, -1)))
-        alt_support, alt_t = int(counts[j]), ts[j].copy()
-    else:
-        alt_support, alt_t = 0, np.full(2, np.nan)
-    return RigidFit(yaw=yaw, t=tvec, inliers=inliers, residuals=residuals, rms_m=rms, cov=cov,
-                    hypotheses=drawn, best_support=best_count, alt_support=alt_support, alt_t=alt_t)
+    if not far.any():
+        return 0, np.full(2, np.nan)
+    j = int(np.argmax(np.where(far, counts, -1)))
+    return int(counts[j]), ts[j].copy()
