@@ -234,6 +234,15 @@ def test_analyses_compute_the_tables_and_targets(tmp_path: Path, fake_results: d
     assert "## Targets" in text and "Regenerate: `" in text
     assert (tmp_path / "docs" / "results" / "environments_accuracy.png").is_file()
     assert "![environments_accuracy](results/environments_accuracy.png)" in text
+    # field-sweeps writes its own section; `all` (write_results_doc) keeps it, once
+    from companion.experiments.results_doc import section_begin, write_section
+
+    write_section(fs, tmp_path / "docs", tmp_path / "fs", 60.0)
+    write_section(fs, tmp_path / "docs", tmp_path / "fs", 60.0)
+    assert doc.read_text().count(section_begin("field-sweeps")) == 1
+    doc = write_results_doc({"sim-offsets": so}, tmp_path / "docs", {}, 2, 60.0, None, tmp_path)
+    text = doc.read_text()
+    assert text.count(section_begin("field-sweeps")) == 1 and "80 ms, not configured" in text
 
 
 def test_cli_analyse_only_writes_tables_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str],

@@ -1,9 +1,11 @@
 """`companion experiment NAME`: the thesis' chapter-4 experiments in the built-in simulator.
 
-NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, field-sweeps, or all (every experiment
+NAME is one of sim-offsets, environments, lens, scene-change, failure-cases, or all (every experiment
 in one pool of worker processes, then docs/results.md), or safety (the fault matrix, then docs/safety.md), or
-hardware-check (the thesis' algorithm against its hardware, then its own section of docs/results.md). Each writes a markdown table, CSV files and PNG
-plots into --out/NAME; --json prints the table as one JSON object on the last line.
+hardware-check (the thesis' algorithm against its hardware) or field-sweeps (latency, mount tilt, heading,
+downwash and light in the field world), each then its own section of docs/results.md. Each writes a
+markdown table, CSV files and PNG plots into --out/NAME; --json prints the table as one JSON object on
+the last line.
 """
 
 from __future__ import annotations
@@ -119,10 +121,11 @@ def _report(names: list[str], results: dict[str, list[dict[str, Any]]], out: Pat
         from companion.experiments.safety import write_doc
 
         print(f"\nwrote {write_doc(reports['safety'], Path(args.docs), wall)}")
-    if "hardware-check" in reports:
-        from companion.experiments.results_doc import write_section
+    from companion.experiments.results_doc import SECTION_EXPERIMENTS, write_section
 
-        print(f"\nwrote {write_section(reports['hardware-check'], Path(args.docs), out / 'hardware-check', wall)}")
+    for name in SECTION_EXPERIMENTS:
+        if name in reports:
+            print(f"\nwrote {write_section(reports[name], Path(args.docs), out / name, wall)}")
     return reports
 
 

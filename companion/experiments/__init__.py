@@ -15,11 +15,11 @@ EXPERIMENTS: dict[str, str] = {
     "lens": "companion.experiments.lens",
     "scene-change": "companion.experiments.scene_change",
     "failure-cases": "companion.experiments.failure_cases",
-    "field-sweeps": "companion.experiments.field_sweeps",
 }
 
 #: experiments run only by name (not part of `all` and docs/results.md)
 EXTRA: dict[str, str] = {
     "safety": "companion.experiments.safety",
     "hardware-check": "companion.experiments.hardware_check",
+    "field-sweeps": "companion.experiments.field_sweeps",
 }

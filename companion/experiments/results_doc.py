@@ -89,9 +89,10 @@ def write_results_doc(reports: dict[str, Report], docs: Path, counts: dict[str, 
                 shutil.copyfile(p, img_dir / p.name)
                 lines.append(f"![{p.stem}](results/{p.name})\n")
         lines.append(f"Per-trial rows: `{out / n / 'trials.csv'}` after the command above.\n")
-    kept = _kept_section(docs / "results.md")  # written by its own command (hardware-check)
-    if kept:
-        lines += [kept, ""]
+    for name in SECTION_EXPERIMENTS:  # each written by its own command
+        kept = _kept_section(docs / "results.md", name)
+        if kept:
+            lines += [kept, ""]
     sitl = docs / "sitl.md"  # the autopilots in SITL: measured by sitl_tests/, kept by hand
     if sitl.is_file():
         lines += ["", sitl.read_text(encoding="utf-8").replace("# ", "## ", 1)]
@@ -100,40 +101,56 @@ def write_results_doc(reports: dict[str, Report], docs: Path, counts: dict[str, 
     return path
 
 
-#: the markers around docs/results.md's section that `companion experiment hardware-check` writes
-SECTION_BEGIN = "<!-- hardware-check: written by `companion experiment hardware-check`; `all` keeps it -->"
-SECTION_END = "<!-- /hardware-check -->"
+#: experiments that write their own section of docs/results.md (their own command; `all` keeps them)
+SECTION_EXPERIMENTS = ("hardware-check", "field-sweeps")
 
 
-def _kept_section(path: Path) -> str:
-    """The marked hardware-check section of an existing results.md (markers included), or ''."""
+def section_begin(name: str) -> str:
+    """The marker that opens experiment `name`'s own section of docs/results.md."""
+    return f"<!-- {name}: written by `companion experiment {name}`; `all` keeps it -->"
+
+
+def section_end(name: str) -> str:
+    """The marker that closes it."""
+    return f"<!-- /{name} -->"
+
+
+SECTION_BEGIN, SECTION_END = section_begin("hardware-check"), section_end("hardware-check")
+
+
+def _kept_section(path: Path, name: str = "hardware-check") -> str:
+    """The marked section of experiment `name` in an existing results.md (markers included), or ''."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError:
         return ""
-    a, b = text.find(SECTION_BEGIN), text.find(SECTION_END)
-    return text[a:b + len(SECTION_END)] if 0 <= a < b else ""
+    begin, end = section_begin(name), section_end(name)
+    a, b = text.find(begin), text.find(end)
+    return text[a:b + len(end)] if 0 <= a < b else ""
 
 
 def section_markdown(rep: Report, out: Path, wall_s: float) -> str:
-    """The hardware-check section: the thesis' figures, ours, the notes, where the per-trial rows are."""
+    """An experiment's own section: the thesis' figures (if any), ours, the notes, where the per-trial rows are."""
     lines = [f"## {rep.title}", "", f"Regenerate: `{rep.command}`"
-             + (f" ({wall_s / 60:.0f} min of wall time here)" if math.isfinite(wall_s) else "") + ".", "",
-             "**Thesis**", "", rep.thesis, "", "**Ours**", "", markdown_table(rep.columns, rep.rows), ""]
+             + (f" ({wall_s / 60:.0f} min of wall time here)" if math.isfinite(wall_s) else "") + ".", ""]
+    if rep.thesis:
+        lines += ["**Thesis**", "", rep.thesis, "", "**Ours**", ""]
+    lines += [markdown_table(rep.columns, rep.rows), ""]
     lines += [note + "\n" for note in rep.notes]
     lines.append(f"Per-trial rows: `{out / 'trials.csv'}` after the command above.")
     return "\n".join(lines)
 
 
 def write_section(rep: Report, docs: Path, out: Path, wall_s: float) -> Path:
-    """Put the hardware-check section into docs/results.md: in place of the old one, else at the end."""
+    """Put an experiment's own section (rep.name) into docs/results.md: in place of its old one, else at
+    the end."""
     path = docs / "results.md"
-    block = f"{SECTION_BEGIN}\n{section_markdown(rep, out, wall_s)}\n{SECTION_END}"
+    block = f"{section_begin(rep.name)}\n{section_markdown(rep, out, wall_s)}\n{section_end(rep.name)}"
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         text = ""
-    old = _kept_section(path)
+    old = _kept_section(path, rep.name)
     text = text.replace(old, block) if old else (text.rstrip("\n") + "\n\n" + block + "\n" if text else block + "\n")
     docs.mkdir(parents=True, exist_ok=True)
     path.write_text(text, encoding="utf-8")
