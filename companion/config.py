@@ -59,7 +59,7 @@ class VisionConfig(Section):
     ransac_sample_size: int = P(2, "correspondences per RANSAC hypothesis (2 is minimal; the thesis used 3)", "count", ge=2, le=3)
     ransac_threshold_m_per_m: float = P(0.012, "inlier distance on the ground per metre of height", "m/m", gt=0.0, le=0.5)
     ransac_threshold_min_m: float = P(0.01, "smallest inlier distance on the ground", "m", gt=0.0, le=1.0)
-    consensus_floor: float = P(0.30, "inlier ratio below which a fit is 'no consensus' (thesis §3.4)", "", ge=0.0, le=1.0)
+    consensus_floor: float = P(0.20, "inlier ratio below which a fit is 'no consensus' (the thesis' 0.30, §3.4, lost the view at 5-9 m over the field world's relief and objects and climbed; the innovation gate, not this floor, keeps wrong fixes out)", "", ge=0.0, le=1.0)
     min_inliers: int = P(10, "fewest inliers for a Fix", "count", ge=3, le=5000)
     ambiguity_ratio: float = P(0.7, "second-best distinct hypothesis support / best above this is 'ambiguous'", "", gt=0.0, le=1.0)
     ambiguity_separation_m_per_m: float = P(0.08, "hypotheses further apart than this (per metre of height) count as distinct", "m/m", gt=0.0, le=2.0)
@@ -107,7 +107,7 @@ class LandingConfig(Section):
 class ControlConfig(Section):
     """PI position control and descent profile (thesis §3.5)."""
 
-    kp: float = P(1.0, "proportional gain: velocity per metre of position error", "1/s", ge=0.0, le=10.0)
+    kp: float = P(0.6, "proportional gain: velocity per metre of position error (1.0 circled the target by 1-2 m at 5-9 m and swung at the hold in the field world, where camera, EKF and autopilot delays add up to most of a second)", "1/s", ge=0.0, le=10.0)
     ki: float = P(0.25, "integral gain", "1/s²", ge=0.0, le=5.0)
     integral_limit_m_s: float = P(0.3, "anti-windup bound of the integral term", "m/s", ge=0.0, le=5.0)
     integral_zone_m: float = P(0.3, "the integral only accumulates while the error is below this (no windup on the approach)", "m", gt=0.0, le=10.0)

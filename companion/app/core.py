@@ -298,8 +298,7 @@ class App:
         t_vis, vs_x, h_x = 0.0, vs, h
         try:
             if frame is not None and frame.image is not None and vs is not None:
-                vs_x, h_x = self.history.at_exposure(vs, h, frame.t - self.cfg.camera.latency_s) \
-                    if self.cfg.camera.time_align else (vs, h)
+                vs_x, h_x = self._at_exposure(frame, vs, h)
                 await self.keeper.step(frame, vs_x, h_x, self.range)
                 vision, t_vis = await self._vision_step(frame, vs_x, h_x)
                 vision_ne = (vs_x.position.north, vs_x.position.east)
@@ -383,6 +382,13 @@ class App:
                 self.liveness.beat()
             await asyncio.wait({task}, timeout=0.2)
         self.texts.say(Severity.INFO, "PL teach chain ready: landing goes on")
+
+    def _at_exposure(self, frame: Frame, vs: VehicleState, h: float | None) -> tuple[VehicleState, float | None]:
+        """The vehicle at the frame's exposure (camera.latency_s before its stamp); with camera.time_align
+        off the newest telemetry, as a frame callback without a history sees it."""
+        if not self.cfg.camera.time_align:
+            return vs, h
+        return self.history.at_exposure(vs, h, frame.t - self.cfg.camera.latency_s)
 
     def _height(self, vs: VehicleState) -> float | None:
         """Height above the takeoff plane: the rangefinder's while it sees the takeoff plane, else (a
