@@ -240,8 +240,10 @@ def test_analyses_compute_the_tables_and_targets(tmp_path: Path, fake_results: d
     write_section(fs, tmp_path / "docs", tmp_path / "fs", 60.0)
     write_section(fs, tmp_path / "docs", tmp_path / "fs", 60.0)
     assert doc.read_text().count(section_begin("field-sweeps")) == 1
+    (tmp_path / "docs" / "field.md").write_text("# Field landing\n\nbench figures\n")  # kept by hand
     doc = write_results_doc({"sim-offsets": so}, tmp_path / "docs", {}, 2, 60.0, None, tmp_path)
     text = doc.read_text()
+    assert "## Field landing\n\nbench figures" in text
     assert text.count(section_begin("field-sweeps")) == 1 and "80 ms, not configured" in text
 
 

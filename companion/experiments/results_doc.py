@@ -93,9 +93,10 @@ def write_results_doc(reports: dict[str, Report], docs: Path, counts: dict[str, 
         kept = _kept_section(docs / "results.md", name)
         if kept:
             lines += [kept, ""]
-    sitl = docs / "sitl.md"  # the autopilots in SITL: measured by sitl_tests/, kept by hand
-    if sitl.is_file():
-        lines += ["", sitl.read_text(encoding="utf-8").replace("# ", "## ", 1)]
+    for kept_by_hand in ("field.md", "sitl.md"):  # bench/landing.py's field figures; the autopilots in SITL
+        extra = docs / kept_by_hand
+        if extra.is_file():
+            lines += ["", extra.read_text(encoding="utf-8").replace("# ", "## ", 1)]
     path = docs / "results.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
