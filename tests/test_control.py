@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -67,6 +69,35 @@ def test_estimator_reinitialises_after_persistent_disagreement() -> None:
     weak = BiasEstimator(reject_limit=1, reinit_consensus=0.5)
     weak.update(0.0, np.zeros(2), np.zeros(2), 1e-4, 0.9)
     assert not weak.update(0.1, np.zeros(2), np.array([3.0, 0.0]), 1e-4, 0.35).accepted
+
+
+def test_a_weak_first_fix_is_outvoted_by_the_fixes_that_agree_against_it() -> None:
+    """A first fix 0.6 m off at 9 m (consensus 0.23) gated out every good fix after it (0.25-0.45, below
+    the strong-fix threshold) until the fix timeout: six fixes that agree among themselves and outnumber
+    the filter's support restart it; six scattered ones, or six against a well-supported filter, do not."""
+    rng = np.random.default_rng(1)
+    good = np.array([0.96, -2.2])
+
+    def weak_start() -> BiasEstimator:
+        be = BiasEstimator(gate_sigma=4.0, gate_min_m=0.15, reject_limit=6, reinit_consensus=0.5)
+        assert be.update(0.0, np.zeros(2), -np.array([0.48, -2.58]), 0.04 ** 2, 0.23).accepted
+        return be
+
+    be = weak_start()
+    res = [be.update(0.1 * i, np.zeros(2), -(good + rng.normal(0, 0.03, 2)), 0.04 ** 2, 0.3) for i in range(1, 7)]
+    assert [r.accepted for r in res] == [False] * 5 + [True] and res[-1].reinitialised
+    pos = be.position(np.zeros(2))
+    assert pos is not None and np.allclose(-pos, good, atol=0.1)
+    scattered = weak_start()
+    for i in range(1, 13):  # 0.6 m off in ever-changing directions: no agreement, no restart
+        ang = 2.4 * i
+        z = np.array([0.48, -2.58]) + 0.6 * np.array([math.cos(ang), math.sin(ang)])
+        assert not scattered.update(0.1 * i, np.zeros(2), -z, 0.04 ** 2, 0.3).accepted
+    strong = BiasEstimator(gate_sigma=4.0, gate_min_m=0.15, reject_limit=6, reinit_consensus=0.5)
+    for i in range(20):
+        strong.update(0.1 * i, np.zeros(2), -good, 0.04 ** 2, 0.6)
+    wrong = good + np.array([0.6, 0.0])  # e.g. one paver period off, consistently
+    assert not any(strong.update(2.0 + 0.1 * i, np.zeros(2), -wrong, 0.04 ** 2, 0.3).accepted for i in range(12))
 
 
 def test_judgement_ages() -> None:

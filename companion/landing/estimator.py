@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,8 @@ class BiasEstimator:
         self.t_update: float | None = None
         self.t_fix: float | None = None
         self.rejects = 0
+        self.support = 0  # fixes accepted since the filter (re)started
+        self._rejected: deque[F64] = deque(maxlen=reject_limit)  # the latest consecutive gated-out fixes
 
     def _predict(self, t: float) -> None:
         if self.t_update is not None and t > self.t_update:
@@ -68,6 +71,7 @@ class BiasEstimator:
             innov_m = 0.0 if self.bias is None else float(np.hypot(*(z - self.bias)))
             first = self.bias is None
             self.bias, self.var_m2, self.t_update, self.t_fix, self.rejects = z, meas_var_m2, t, t, 0
+            self.support = 1
             return GateResult(True, innov_m, math.inf, first)
         self._predict(t)
         innov = z - self.bias
@@ -75,16 +79,32 @@ class BiasEstimator:
         gate = max(self.gate_min_m, self.gate_sigma * math.sqrt(self.var_m2 + meas_var_m2))
         if dist > gate:
             self.rejects += 1
-            if self.rejects >= self.reject_limit and consensus >= self.reinit_consensus:
-                # The filter has been wrong for a while and a strong fix disagrees: start again from it.
+            self._rejected.append(z)
+            if self.rejects >= self.reject_limit and (consensus >= self.reinit_consensus or self._outvoted(gate)):
+                # The filter has been wrong for a while and a strong fix disagrees, or more fixes agree
+                # among themselves against it than it rests on (a weak first fix): start again from this one.
                 self.bias, self.var_m2, self.t_fix, self.rejects = z, meas_var_m2, t, 0
+                self.support = 1
+                self._rejected.clear()
                 return GateResult(True, dist, gate, True)
             return GateResult(False, dist, gate, False)
         gain = self.var_m2 / (self.var_m2 + meas_var_m2)
         self.bias = self.bias + gain * innov
         self.var_m2 = (1.0 - gain) * self.var_m2
         self.t_fix, self.rejects = t, 0
+        self.support += 1
+        self._rejected.clear()
         return GateResult(True, dist, gate, False)
+
+    def _outvoted(self, gate_m: float) -> bool:
+        """The latest reject_limit gated-out fixes agree with each other (all within the gate of their
+        median) and outnumber the fixes the filter has accepted since it started: the filter, not they,
+        is wrong (it started on one weak fix, 0.6 m off, and gated out every good fix after it)."""
+        if len(self._rejected) < self.reject_limit or self.support >= len(self._rejected):
+            return False
+        pts = np.array(self._rejected)
+        spread = np.hypot(*(pts - np.median(pts, axis=0)).T)
+        return bool(np.all(spread <= gate_m))
 
     def shift(self, jump_ne: F64) -> None:
         """The EKF position jumped by `jump_ne` (a GPS glitch or an EKF reset): move the bias with it, so
