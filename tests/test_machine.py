@@ -11,6 +11,7 @@ import pytest
 from companion.config import Config, ControlConfig
 from companion.landing.machine import (
     ACTIVE,
+    FIRST_FIX_GRACE_S,
     TRANSITIONS,
     Action,
     Command,
@@ -138,7 +139,9 @@ def drive(row: Row) -> tuple[LandingMachine, list]:
             tt = t + 0.1 * i
             outs.append(m.step(inp(tt, range=None)))
     elif e is Event.FIX_TIMEOUT:
-        tt = t + CFG.safety.fix_timeout_s + 1.0
+        if row.state in ACTIVE and row.state is not S.RETURN:
+            outs.append(m.step(inp(t, vision=fix(t))))  # a second fix: the track is confirmed, no grace
+        tt = t + CFG.safety.fix_timeout_s + 1.0 + (FIRST_FIX_GRACE_S if m.bias.support <= 1 else 0.0)
         outs.append(m.step(inp(tt)))
     elif e is Event.GEOFENCE:
         outs.append(m.step(inp(t, vehicle=vs(t, ne=(CFG.safety.geofence_radius_m + 5.0, 0.0)))))
@@ -194,6 +197,16 @@ def test_table_walk_every_event_in_every_state(state: LandingState) -> None:
             if tr is not None:
                 row = rows.get((tr.prev, tr.event))
                 assert row is not None and (row.next, row.action) == (tr.next, tr.action), (state, e, tr)
+
+
+def test_a_single_fix_gets_the_first_fix_grace() -> None:
+    """One fix is not yet a track (a weak first fix may be outvoted by the next ones): the fix timeout
+    waits FIRST_FIX_GRACE_S longer until a second fix confirms it."""
+    m = machine_in(S.DESCEND_MATCH)  # one fix so far
+    t = 100.0 + CFG.safety.fix_timeout_s + 1.0
+    assert m.step(inp(t)).transition is None
+    out = m.step(inp(t + FIRST_FIX_GRACE_S))
+    assert out.transition is not None and out.transition.event is Event.FIX_TIMEOUT
 
 
 def test_an_event_outside_the_table_is_an_error() -> None:

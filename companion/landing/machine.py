@@ -54,8 +54,9 @@ CONTROL_CONFIRM_S = 3.0
 LANDING_START_BAND_M = 1.5
 #: ... and when the vehicle moves slower than this horizontally (m/s)
 LANDING_START_SPEED_M_S = 0.5
-#: before the first fix of a landing, the fix timeout is longer by this much (the first match is the
-#: hardest: highest, with the GPS offset still unknown) (s)
+#: until a second fix confirms the first (or before any), the fix timeout is longer by this much: the first
+#: match is the hardest (highest, the GPS offset still unknown), and a weak first fix that the next ones
+#: outvote (companion.landing.estimator) needs their number to arrive (s)
 FIRST_FIX_GRACE_S = 5.0
 #: environment variable that makes every machine strict (set by the test suite)
 STRICT_ENV = "COMPANION_STRICT_TABLE"
@@ -212,7 +213,7 @@ class LandingMachine(Touchdown):
         if self.state not in (S.FINAL_DESCENT, S.RECOVERY_CLIMB):
             ref = self.bias.t_fix if self.bias.t_fix is not None and self.takeover_at is not None and \
                 self.bias.t_fix >= self.takeover_at else self.takeover_at
-            if ref is not None and now - ref > sf.fix_timeout_s + (FIRST_FIX_GRACE_S if self.bias.t_fix is None else 0.0):
+            if ref is not None and now - ref > sf.fix_timeout_s + (FIRST_FIX_GRACE_S if self.bias.support <= 1 else 0.0):
                 return Event.FIX_TIMEOUT, f"{now - ref:.1f} s"
         if self.teach is not None and self._ekf_ne is not None:
             d = min(float(np.hypot(k.north - self._ekf_ne[0], k.east - self._ekf_ne[1]))
