@@ -165,6 +165,7 @@ class SafetyConfig(Section):
     landing_timeout_s: float = P(180.0, "total precision landing time limit", "s", gt=5.0, le=3600.0)
     gate_sigma: float = P(4.0, "innovation gate in standard deviations", "sigma", gt=0.0, le=100.0)
     gate_min_m: float = P(0.15, "innovation gate never tighter than this", "m", gt=0.0, le=50.0)
+    ekf_drift_m_per_sqrt_s: float = P(0.1, "how fast the EKF's position error may wander (a random walk: its spread grows with the square root of time): the estimate's uncertainty grows this way between accepted fixes, and with it the innovation gate. A standalone GPS wanders 0.1-0.5 m within 5 s; at 0.05 the gate shut out the good fixes at the 1 m hold after such a wander and the vehicle followed the EKF away", "m/√s", gt=0.0, le=5.0)
     gate_reject_limit: int = P(6, "consecutive gated-out fixes after which the gate re-initialises on a strong fix", "count", ge=1, le=1000)
     fix_filter: Literal["kalman", "latest"] = P("kalman", "how fixes become the position estimate: kalman: the EKF-minus-visual offset is Kalman-filtered behind the innovation gate above; latest: every fix replaces it, unfiltered and ungated (the thesis: the PI acts on the newest fix)", "")
     ekf_jump_m: float = P(0.5, "an EKF position step this much larger than its velocity explains is a jump (GPS glitch, EKF reset): the estimate is held through it (0 disables)", "m", ge=0.0, le=100.0)

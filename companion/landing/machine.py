@@ -74,6 +74,7 @@ class LandingMachine(Touchdown):
         self.teach: TeachSummary | None = None
         self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
                                   reject_limit=cfg.safety.gate_reject_limit,
+                                  drift_m_per_sqrt_s=cfg.safety.ekf_drift_m_per_sqrt_s,
                                   filtered=cfg.safety.fix_filter == "kalman")
         self.pc = PositionController(cfg.control)
         self.history: list[Transition] = []
