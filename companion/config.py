@@ -59,7 +59,7 @@ class VisionConfig(Section):
     ransac_sample_size: int = P(2, "correspondences per RANSAC hypothesis (2 is minimal; the thesis used 3)", "count", ge=2, le=3)
     ransac_threshold_m_per_m: float = P(0.012, "inlier distance on the ground per metre of height", "m/m", gt=0.0, le=0.5)
     ransac_threshold_min_m: float = P(0.01, "smallest inlier distance on the ground", "m", gt=0.0, le=1.0)
-    consensus_floor: float = P(0.20, "inlier ratio below which a fit is 'no consensus' (the thesis' 0.30, §3.4, lost the view at 5-9 m over the field world's relief and objects and climbed; the innovation gate, not this floor, keeps wrong fixes out)", "", ge=0.0, le=1.0)
+    consensus_floor: float = P(0.30, "inlier ratio below which a fit is 'no consensus' (thesis §3.4). At 0.20 the field world lost the view less often at 5-9 m, but a frame of a different place (flagstones, 17 of 69 matches) then passed as a fix: the floor stays at the thesis' value", "", ge=0.0, le=1.0)
     min_inliers: int = P(10, "fewest inliers for a Fix", "count", ge=3, le=5000)
     ambiguity_ratio: float = P(0.7, "second-best distinct hypothesis support / best above this is 'ambiguous'", "", gt=0.0, le=1.0)
     ambiguity_separation_m_per_m: float = P(0.08, "hypotheses further apart than this (per metre of height) count as distinct", "m/m", gt=0.0, le=2.0)

@@ -33,7 +33,7 @@ def test_thesis_parameters_are_the_defaults() -> None:
     c = Config()
     assert (c.teach.fine_step_m, c.teach.fine_until_m, c.teach.coarse_step_m, c.teach.top_m) == (0.1, 2.0, 0.25, 7.5)
     assert c.control.hold_height_m == 1.0
-    assert c.vision.consensus_floor == 0.20  # the thesis' 0.30 is in the shipped thesis configuration
+    assert c.vision.consensus_floor == 0.30
 
 
 def test_the_thesis_configuration_keeps_the_thesis_floor_and_gain() -> None:

@@ -23,7 +23,6 @@ from companion.sim.field import (
     GroundEffect,
     LandDetector,
     Lens,
-    LensCamera,
     Mount,
     RangefinderErrors,
     StreamClock,
@@ -34,6 +33,7 @@ from companion.sim.field import (
 )
 from companion.sim.harness import SimHarness
 from companion.sim.scenario import Scenario
+from companion.sim.true_lens import LensCamera
 from companion.sim.vehicle import EkfErrors, MissionItem, SimVehicle, VehicleParams, ground_effect_gain
 from companion.sim.wind import FieldWind, GpsDrift, Wind, dryden_low_altitude
 from companion.sim.worldspec import Box
