@@ -79,10 +79,10 @@ class Renderer(GroundPass, ObjectPass, SensorPass):
         if fr is not None and fr.exposure_s is not None and blur_s > 0:
             blur_s = fr.exposure_s  # the auto-exposure's exposure time is what smears the image
         if blur_s > 0 and any(r != 0 for r in body_rates):
-            flow = self._blur_flow(body_rates, blur_s)
-            if flow is not None:
+            got = self._blur_field(body_rates, blur_s)
+            if got is not None:
                 cv2.bitwise_and(packed, self._pre["valid"], dst=packed)  # blur black, not ground, in at the rim
-                packed = self._motion_blur(self._unpack(packed), flow)
+                packed = self._motion_blur(self._unpack(packed), *got)
         self._effects(packed, exposure, t, rng, 1.0 if fr is None else fr.gain)
         if self.scene is not None:
             self.scene.observe(self._mean_grey(packed), t)

@@ -134,6 +134,12 @@ class SensorPass(RenderState):
 
     def _blur_flow(self, rates_frd: tuple[float, float, float], exposure_s: float) -> F32 | None:
         """Per packed pixel, the image motion (px) during the exposure; None if it stays under 0.5 px."""
+        got = self._blur_field(rates_frd, exposure_s)
+        return None if got is None else got[0]
+
+    def _blur_field(self, rates_frd: tuple[float, float, float], exposure_s: float) -> tuple[F32, float] | None:
+        """`_blur_flow` and its largest |component| (px), made chunk by chunk (each chunk's sum and
+        extremes while it is in the cache)."""
         w_cam = R_BODY_CAM.T @ np.asarray(rates_frd, np.float64) * exposure_s
         fx, fy, fz, _ = self._unit_flows()
         if "flow_max" not in self._pre:  # per axis, the largest image motion component of a unit rotation
@@ -145,23 +151,47 @@ class SensorPass(RenderState):
         nodes = np.tensordot(w_cam, self._pre["flow_nodes"], axes=1)
         if float(np.abs(nodes).max()) < 0.5 - 1e-3:
             return None
-        flow = np.empty_like(fx)
-        cv2.addWeighted(fx, float(w_cam[0]), fy, float(w_cam[1]), 0.0, dst=flow)
-        cv2.scaleAdd(fz, float(w_cam[2]), flow, dst=flow)
-        lo, hi, _, _ = cv2.minMaxLoc(flow.reshape(self._rows, -1))
-        return flow if max(-lo, hi) >= 0.5 else None
+        b = self._buffers()
+        if "flow" not in b:
+            b["flow"] = np.empty_like(fx)
+        flow = b["flow"]
+        w0, w1, w2 = (float(v) for v in w_cam)
+        length = 0.0
+        step = self._chunk_rows
+        for r0 in range(0, self._rows, step):
+            f = flow[r0:r0 + step]
+            cv2.addWeighted(fx[r0:r0 + step], w0, fy[r0:r0 + step], w1, 0.0, dst=f)
+            cv2.scaleAdd(fz[r0:r0 + step], w2, f, dst=f)
+            lo, hi, _, _ = cv2.minMaxLoc(f.reshape(f.shape[0], -1))
+            length = max(length, -lo, hi)
+        return (flow, length) if length >= 0.5 else None
 
-    def _motion_blur(self, img: U8, flow: F32) -> U8:
-        """Packed pixels of `img` averaged along their motion (`taps` samples over the exposure)."""
-        lo, hi, _, _ = cv2.minMaxLoc(flow.reshape(flow.shape[0], -1))
-        length = max(-lo, hi)  # the largest |component|, without an array of absolute values
+    def _motion_blur(self, img: U8, flow: F32, length: float | None = None) -> U8:
+        """Packed pixels of `img` averaged along their motion (`taps` samples over the exposure), chunk
+        by chunk (each chunk's tap coordinates, samples and sum stay in the cache). `length`: the
+        largest |component| of `flow` (px), if known."""
+        if length is None:
+            lo, hi, _, _ = cv2.minMaxLoc(flow.reshape(flow.shape[0], -1))
+            length = max(-lo, hi)  # the largest |component|, without an array of absolute values
         taps = int(min(9, max(2, math.ceil(length))))
         base = self._unit_flows()[3]
-        acc = np.zeros(flow.shape[:2], np.float32)
-        mp = np.empty_like(base)
-        tap = np.empty(flow.shape[:2], np.uint8)
-        for s in np.linspace(-0.5, 0.5, taps):
-            cv2.scaleAdd(flow, float(s), base, dst=mp)
-            cv2.remap(img, mp, None, cv2.INTER_LINEAR, tap, cv2.BORDER_CONSTANT)
-            cv2.accumulate(tap, acc)
-        return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / taps), np.uint8)
+        step = self._chunk_rows
+        b = self._buffers()
+        if "blur" not in b:
+            b["blur"] = (np.empty((step, COLS, 2), np.float32), np.empty((step, COLS), np.uint8),
+                         np.empty((step, COLS), np.float32), np.empty((self._rows, COLS), np.uint8))
+        mp, tap, acc, out = b["blur"]
+        shifts = [float(s) for s in np.linspace(-0.5, 0.5, taps)]
+        scale_add, remap, accumulate, linear, constant = cv2.scaleAdd, cv2.remap, cv2.accumulate, cv2.INTER_LINEAR, \
+            cv2.BORDER_CONSTANT
+        for r0 in range(0, flow.shape[0], step):
+            fc, bc = flow[r0:r0 + step], base[r0:r0 + step]
+            m = fc.shape[0]
+            mc, tc, ac = mp[:m], tap[:m], acc[:m]
+            ac.fill(0.0)
+            for s in shifts:
+                scale_add(fc, s, bc, dst=mc)
+                remap(img, mc, None, linear, tc, constant)
+                accumulate(tc, ac)
+            cv2.convertScaleAbs(ac, dst=out[r0:r0 + m], alpha=1.0 / taps)
+        return out
