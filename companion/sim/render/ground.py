@@ -165,7 +165,7 @@ def _ground_kernel(chunks: list[tuple[Any, ...]], site_layer: tuple[Any, ...], d
     else:
         disp = None
     constant, u8, cmp, le, sky_max = cv2.BORDER_CONSTANT, cv2.CV_8U, cv2.compare, cv2.CMP_LE, float(EB_SKY_MAX)
-    copy_to, add, minmax, extract = cv2.copyTo, cv2.add, cv2.minMaxLoc, cv2.extractChannel
+    copy_to, add, minmax, split = cv2.copyTo, cv2.add, cv2.minMaxLoc, cv2.split
     for px, py, beta, oc, wz, wzi, fl, fli, eb, ls, qx, qxi, qy, qyi, site, det, irr, skym, skyv, dxb, dyb, l4 \
             in chunks:
         aw(px, c0, py, c1, c2, wz)
@@ -196,9 +196,7 @@ def _ground_kernel(chunks: list[tuple[Any, ...]], site_layer: tuple[Any, ...], d
                 moved = xhi >= rx0 and xlo <= rx1 and yhi >= ry0 and ylo <= ry1
             if moved:  # light and displacement in one lookup
                 remap(lmap4, wz, fl, linear, l4, constant, far4)
-                extract(l4, 0, irr)
-                extract(l4, 1, dxb)
-                extract(l4, 2, dyb)
+                split(l4, [irr, dxb, dyb, fl])  # one pass (fl takes the unused fourth channel)
             else:
                 remap(lmap, wz, fl, linear, irr, constant, far)
             if minmax(eb)[0] <= sky_max:  # the sky (exponent byte <= EB_SKY_MAX) gets the exposure alone
