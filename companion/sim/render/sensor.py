@@ -182,16 +182,22 @@ class SensorPass(RenderState):
                          np.empty((step, COLS), np.float32), np.empty((self._rows, COLS), np.uint8))
         mp, tap, acc, out = b["blur"]
         shifts = [float(s) for s in np.linspace(-0.5, 0.5, taps)]
-        scale_add, remap, accumulate, linear, constant = cv2.scaleAdd, cv2.remap, cv2.accumulate, cv2.INTER_LINEAR, \
-            cv2.BORDER_CONSTANT
+        scale_add, remap, linear, constant = cv2.scaleAdd, cv2.remap, cv2.INTER_LINEAR, cv2.BORDER_CONSTANT
         for r0 in range(0, flow.shape[0], step):
-            fc, bc = flow[r0:r0 + step], base[r0:r0 + step]
+            fc, bc, oc = flow[r0:r0 + step], base[r0:r0 + step], out[r0:r0 + step]
             m = fc.shape[0]
             mc, tc, ac = mp[:m], tap[:m], acc[:m]
+            if taps == 2:  # the usual case (under 2 px): the mean of two 8-bit samples, rounded as below
+                scale_add(fc, shifts[0], bc, dst=mc)
+                remap(img, mc, None, linear, tc, constant)
+                scale_add(fc, shifts[1], bc, dst=mc)
+                remap(img, mc, None, linear, oc, constant)
+                cv2.addWeighted(tc, 0.5, oc, 0.5, 0.0, dst=oc)
+                continue
             ac.fill(0.0)
             for s in shifts:
                 scale_add(fc, s, bc, dst=mc)
                 remap(img, mc, None, linear, tc, constant)
-                accumulate(tc, ac)
-            cv2.convertScaleAbs(ac, dst=out[r0:r0 + m], alpha=1.0 / taps)
+                cv2.accumulate(tc, ac)
+            cv2.convertScaleAbs(ac, dst=oc, alpha=1.0 / taps)
         return out
