@@ -25,13 +25,16 @@ _FACE_NORMALS = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0,
 class ObjectPass(RenderState):
     """Boxes and patches over the ground (mixed into `Renderer`)."""
 
-    def _candidates(self, frame: tuple[F64, F64, F64, F64], R: F64) -> I64:
+    def _candidates(self, frame: tuple[F64, F64, F64, F64], R: F64, block_ok: NDArray[np.bool_] | None = None) -> I64:
         """Tiles whose ray cone can meet the object's volume (`frame`: see `_object_frame`; the test:
-        `_cones_meet`). Blocks of 4×4 tiles are tested first, then the tiles of the blocks that pass."""
+        `_cones_meet`). Blocks of 4×4 tiles are tested first (or `block_ok` says which pass), then the
+        tiles of the blocks that pass."""
         pre = self._pre
         rot, o_l, lo, hi = frame
         M = rot @ R
-        blocks = np.flatnonzero(_cones_meet(pre["block_axis"], pre["block_sin"], M, o_l, lo, hi))
+        if block_ok is None:
+            block_ok = _cones_meet(pre["block_axis"], pre["block_sin"], M, o_l, lo, hi)
+        blocks = np.flatnonzero(block_ok)
         if blocks.size == 0:
             return np.zeros(0, np.int64)
         starts, lens = pre["block_start"][blocks], pre["block_len"][blocks]
@@ -50,13 +53,13 @@ class ObjectPass(RenderState):
         objs.sort(key=lambda o: -math.hypot(o.north - pos[0], o.east - pos[1]))  # far first
         flat = packed.reshape(-1)
         tt = TILE * TILE
-        for o in objs:
-            if fr is not None:  # in the field's clutter, skip what spans under ~2 pixels (a stone far off)
-                size = math.sqrt(o.length_m**2 + o.width_m**2 + o.height_m**2)
-                if size < 0.006 * math.dist((o.north, o.east, 0.0), (pos[0], pos[1], pos[2])):
-                    continue
-            frame = _object_frame(w, o, pos)
-            tiles = self._candidates(frame, R)
+        if fr is not None:  # in the field's clutter, skip what spans under ~2 pixels (a stone far off)
+            objs = [o for o in objs if math.sqrt(o.length_m**2 + o.width_m**2 + o.height_m**2)
+                    >= 0.006 * math.dist((o.north, o.east, 0.0), (pos[0], pos[1], pos[2]))]
+        frames = [_object_frame(w, o, pos) for o in objs]
+        blocks = _blocks_meet(self._pre, frames, R)  # every object's block test at once
+        for o, frame, block_ok in zip(objs, frames, blocks, strict=True):
+            tiles = self._candidates(frame, R, block_ok)
             if tiles.size == 0:
                 continue
             if isinstance(o, Box):
@@ -221,26 +224,40 @@ def _wrap(q: F32, period: float, c1: float, fl: F32, X: F32, Xi: NDArray[np.int3
     np.subtract(Xi, ls, out=Xi)  # × 2^-L, exactly (numpy: no saturation, faster)
 
 
+def _blocks_meet(pre: dict[str, Any], frames: list[tuple[F64, F64, F64, F64]], R: F64) -> NDArray[np.bool_]:
+    """`_cones_meet` of the 4×4-tile blocks for several objects at once (one row per object)."""
+    if not frames:
+        return np.zeros((0, pre["block_axis"].shape[0]), bool)
+    M = np.stack([f[0] @ R for f in frames])
+    o_l, lo, hi = (np.stack([f[k] for f in frames]) for k in (1, 2, 3))
+    return _cones_meet(pre["block_axis"], pre["block_sin"], M, o_l, lo, hi)
+
+
 def _cones_meet(axes: F64, sins: F64, M: F64, o_l: F64, lo: F64, hi: F64) -> NDArray[np.bool_]:
     """Which ray cones (unit axes in camera axes, sines of their half-angles) can meet the object-axis
     volume [lo, hi] (a box, or a face when lo = hi on one axis) seen from o_l; M turns camera axes
     into object axes. A cone can only if its axis ray hits the volume grown by (farthest corner
-    distance) · sin(half-angle)."""
-    far = np.maximum(np.abs(lo - o_l), np.abs(hi - o_l))  # per axis, to the farther face
-    dmax = math.sqrt(float((far * far).sum()))  # farthest corner
-    d = np.ascontiguousarray((axes @ M.T).T)  # cone axes in object axes, one row per axis
+    distance) · sin(half-angle). M, o_l, lo and hi may be stacked for several objects (a leading
+    axis): then one row of answers per object."""
+    many = M.ndim == 3
+    if not many:
+        M, o_l, lo, hi = M[None], o_l[None], lo[None], hi[None]
+    lo_r, hi_r = lo - o_l, hi - o_l
+    far = np.maximum(np.abs(lo_r), np.abs(hi_r))  # per axis, to the farther face
+    dmax = np.sqrt((far * far).sum(axis=1))[:, None]  # farthest corner
+    d = np.matmul(M, axes.T)  # cone axes in object axes: (object, axis, cone)
     d[np.abs(d) < 1e-12] = 1e-12
     grow = dmax * sins + 1e-3
-    t_near, t_far = _slab(d[0], lo[0] - o_l[0], hi[0] - o_l[0], grow)
+    t_near, t_far = _slab(d[:, 0], lo_r[:, 0:1], hi_r[:, 0:1], grow)
     for k in (1, 2):  # the slab test axis by axis (a reduction over a short axis is slow in numpy)
-        t1, t2 = _slab(d[k], lo[k] - o_l[k], hi[k] - o_l[k], grow)
+        t1, t2 = _slab(d[:, k], lo_r[:, k:k + 1], hi_r[:, k:k + 1], grow)
         np.maximum(t_near, t1, out=t_near)
         np.minimum(t_far, t2, out=t_far)
     ok: NDArray[np.bool_] = (t_near <= t_far) & (t_far > 0)
-    return ok
+    return ok if many else ok[0]
 
 
-def _slab(d: F64, lo: float, hi: float, grow: F64) -> tuple[F64, F64]:
+def _slab(d: F64, lo: F64, hi: F64, grow: F64) -> tuple[F64, F64]:
     """Entry and exit parameters of rays of direction component d through the slab [lo − grow, hi + grow]."""
     t1 = (lo - grow) / d
     t2 = (hi + grow) / d
