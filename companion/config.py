@@ -60,6 +60,7 @@ class VisionConfig(Section):
     ransac_threshold_m_per_m: float = P(0.012, "inlier distance on the ground per metre of height", "m/m", gt=0.0, le=0.5)
     ransac_threshold_min_m: float = P(0.01, "smallest inlier distance on the ground", "m", gt=0.0, le=1.0)
     consensus_floor: float = P(0.30, "inlier ratio below which a fit is 'no consensus' (thesis §3.4). At 0.20 the field world lost the view less often at 5-9 m, but a frame of a different place (flagstones, 17 of 69 matches) then passed as a fix: the floor stays at the thesis' value", "", ge=0.0, le=1.0)
+    consensus_floor_tracking: float = P(0.20, "the consensus floor for a fit whose matches were gated by the estimator's prediction (the filter runs on recent fixes and only matches that agree with it take part). A lower floor keeps the view at 5-9 m where the field world's motion and light cost matches; a fit without a prediction (the first fix, a restart, a frame of some other place) still needs consensus_floor. Set it equal to consensus_floor for the thesis' single floor", "", ge=0.0, le=1.0)
     min_inliers: int = P(10, "fewest inliers for a Fix", "count", ge=3, le=5000)
     ambiguity_ratio: float = P(0.7, "second-best distinct hypothesis support / best above this is 'ambiguous'", "", gt=0.0, le=1.0)
     ambiguity_separation_m_per_m: float = P(0.08, "hypotheses further apart than this (per metre of height) count as distinct", "m/m", gt=0.0, le=2.0)

@@ -18,7 +18,7 @@ from companion.types import Attitude, Fix, Frame, NoFix, NoFixReason
 from companion.vision.camera import load_camera
 from companion.vision.features import self_similarity
 from companion.vision.localizer import GroundFeatures, LiveFeatures, Localizer, keyframe_order
-from companion.vision.rigid import ransac_rigid
+from companion.vision.rigid import RigidFit, ransac_rigid
 
 #: Shipped surface textures (companion/assets) with their ground sample distance, m/px.
 SURFACES = {
@@ -152,6 +152,36 @@ def test_a_different_place_gives_no_fix(loc: Localizer, renderers: dict[str, Ren
         assert isinstance(res, NoFix), res
         assert res.reason in (NoFixReason.NO_CONSENSUS, NoFixReason.TOO_FEW_MATCHES, NoFixReason.AMBIGUOUS)
         assert res.consensus < 0.3
+
+
+def test_a_different_place_gives_no_fix_under_a_prediction(loc: Localizer, renderers: dict[str, Renderer]) -> None:
+    """The lower floor of a tracked fit (vision.consensus_floor_tracking) must not let a frame of another
+    place through: the prediction gate leaves only matches near the predicted offset, and those are
+    random for another place."""
+    assert loc.cfg.consensus_floor_tracking < loc.cfg.consensus_floor
+    r = renderers["flagstones"]
+    for i, (dn, de, h) in enumerate([(30.0, 25.0, 2.0), (-40.0, 12.0, 5.5), (22.0, -31.0, 7.5)]):
+        feats = loc.describe(_render(r, 0.0, 0.0, h, 0.0, 0.0, 0.4), 0.0, 0.0, h)
+        frame = Frame(0.0, _render(r, dn, de, h + 0.1, 0.05, -0.05, 1.0), i)
+        for pred in ((0.0, 0.0), (0.3, -0.2, 0.6)):
+            res = loc.locate(frame, Attitude(0.0, 0.05, -0.05, 1.0), h + 0.1, feats, predicted=pred)
+            assert isinstance(res, NoFix), (res, pred)
+
+
+def test_the_tracking_floor_applies_only_to_a_gated_fit(loc: Localizer) -> None:
+    """A fit with 25 % consensus: no fix on its own (consensus_floor 0.30), a fix when its matches were
+    gated by the estimator's prediction (consensus_floor_tracking 0.20)."""
+    n, k = 100, 25
+    inl = np.zeros(n, bool)
+    inl[:k] = True
+    fit = RigidFit(yaw=0.1, t=np.array([0.2, -0.1]), inliers=inl, residuals=np.zeros(n), rms_m=0.01,
+                   cov=np.eye(3) * 1e-4, hypotheses=50, best_support=k, alt_support=0, alt_t=np.zeros(2))
+    alone = loc.judge(fit, n, 3.0, 1.0, 4)
+    assert isinstance(alone, NoFix) and alone.reason is NoFixReason.NO_CONSENSUS
+    tracked = loc.judge(fit, n, 3.0, 1.0, 4, tracking=True)
+    assert isinstance(tracked, Fix) and tracked.inliers == k
+    strict = Localizer(loc.camera, loc.cfg.model_copy(update={"consensus_floor_tracking": 0.3}))
+    assert isinstance(strict.judge(fit, n, 3.0, 1.0, 4, tracking=True), NoFix)
 
 
 @pytest.fixture(scope="module")

@@ -310,6 +310,38 @@ def test_vision_request_prefers_a_keyframe_that_covers_the_spot_below() -> None:
     assert keyframe_order(straight, 1.0, np.zeros(2), below=3)[0] in (3, 4)
 
 
+def test_a_keyframe_that_keeps_failing_yields_its_turn() -> None:
+    """The coverage model ranks the high keyframes first (they cover the spot, at 2-2.6x the scale). When
+    every frame fails on them, the keyframes near the live height taken to the side get their turn after
+    a miss or two, and once one of those fixes it stays ahead of the failing ones."""
+    heights = [0.5, 1.0, 1.5, 2.0, 2.3, 2.6, 4.5, 4.8, 5.1]
+    offsets = [0.0, 0.6, 1.2, 2.2, 2.4, 2.6, 2.5, 2.5, 2.5]
+    kfs = tuple(KeyframeInfo(i, h, 0.0, 0.0, 0.0, 0.0, d, -h, float(i), anchor_n=0.0, anchor_e=d)
+                for i, (h, d) in enumerate(zip(heights, offsets, strict=True)))
+    high = {6, 7, 8}
+    assert set(keyframe_order(kfs, 2.1, np.zeros(2), below=3)) == high
+    m = machine_in(S.DESCEND_MATCH)
+    m.set_teach(TeachSummary(kfs, 0.0, 0.0, 1.0))
+    m.bias.bias = None
+    t = 100.1
+    m.step(inp(t, h=2.1))
+    fixed_on = None
+    for _ in range(4):  # what locate_in_order does: the first keyframe of the request that fixes
+        req = m.vision_request()
+        assert req is not None
+        low = [j for j in req.keyframes if j not in high]
+        t += 0.07
+        if low:
+            fixed_on = low[0]
+            m.step(inp(t, h=2.1, vision=fix(t, kf=fixed_on, h=2.1)))
+            break
+        m.step(inp(t, h=2.1, vision=nofix(t, kf=req.keyframes[0])))
+    assert fixed_on is not None, "the failing keyframes kept every request"
+    assert fixed_on not in m.kf_misses and all(m.kf_misses.get(i, 0) >= 1 for i in high)
+    req = m.vision_request()
+    assert req is not None and req.keyframes[0] not in high
+
+
 def test_recovery_attempts_are_bounded() -> None:
     m = machine_in(S.DESCEND_MATCH)
     t = 100.1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +26,7 @@ def _disk_overlap(r1: float, r2: float, d: float) -> float:
 
 
 def keyframe_order(kfs: tuple[KeyframeInfo, ...], height_m: float, position: F64, below: int,
-                   n: int = 3) -> list[int]:
+                   n: int = 3, misses: Mapping[int, int] | None = None) -> list[int]:
     """The keyframes (positions in `kfs`) most likely to match a frame at `height_m` over `position`
     (relative to the anchor), best first.
 
@@ -35,20 +36,34 @@ def keyframe_order(kfs: tuple[KeyframeInfo, ...], height_m: float, position: F64
     on a sideways climb the keyframes at the live height were taken a metre or more to the side, and
     a higher one that still covers the spot below matches better (measured: at a 1 m hold over the
     takeoff point after a diagonal climb, keyframes at 0.6-1.2 m failed on every frame, those at
-    1.3-1.9 m matched)."""
+    1.3-1.9 m matched).
+
+    misses: keyframe index -> frames in a row the keyframe was tried and failed; each miss discounts
+    its score by MISS_DISCOUNT (at most MISS_CAP times), so the next candidates get their turn. Measured
+    in the field world: at 2.1 m after a diagonal climb the model ranked keyframes at 4.5-5 m first (they
+    cover the spot, but 2.4x the scale) and every frame failed on them, while those at 1.0-2.5 m gave
+    fixes; the vehicle climbed three times and fell back to LAND."""
     h = max(height_m, 0.05)
     cands = [j for j, kf in enumerate(kfs) if h / 2.5 <= kf.height_m <= 2.5 * h]
     if not cands:
         return [below] + [j for j in (below - 1, below + 1) if 0 <= j < len(kfs)]
 
+    missed = misses or {}
+
     def score(j: int) -> float:  # a landing keyframe only where the takeoff's own cover the spot half as well
-        return coverage_score(kfs[j], h, position) * (LANDING_KEYFRAME_WEIGHT if kfs[j].landing else 1.0)
+        kf = kfs[j]
+        return coverage_score(kf, h, position) * (LANDING_KEYFRAME_WEIGHT if kf.landing else 1.0) * \
+            MISS_DISCOUNT ** min(missed.get(kf.index, 0), MISS_CAP)
 
     return sorted(cands, key=lambda j: (-score(j), abs(kfs[j].height_m - h)))[:n]
 
 
 #: a landing keyframe carries its anchoring fix's error: it is chosen only where it covers the spot twice as well
 LANDING_KEYFRAME_WEIGHT = 0.5
+#: score factor per frame in a row a keyframe was tried and failed, and the most misses counted: after
+#: three misses (0.34) a keyframe covering the spot half as well goes first; one fix restores it
+MISS_DISCOUNT = 0.7
+MISS_CAP = 6
 
 
 def coverage_score(kf: KeyframeInfo, height_m: float, position: F64) -> float:

@@ -103,6 +103,8 @@ class LandingMachine(Touchdown):
         self._target_kf: KeyframeInfo | None = None  # the keyframe of the newest accepted fix
         self.last_consensus = 0.0
         self.fresh_fix = False
+        self.kf_misses: dict[int, int] = {}  # keyframe index -> frames in a row it was tried and failed
+        self._asked: tuple[int, ...] = ()  # keyframe indices of the newest vision request, in order
         self.pc.reset()
 
     # ---- configuration inputs -------------------------------------------------------------------

@@ -33,6 +33,8 @@ class Sighting:
     last_consensus: float
     bad_frames: int
     fresh_fix: bool
+    kf_misses: dict[int, int]
+    _asked: tuple[int, ...]
     _now: float
     _height: float | None
     _ekf_ne: F64 | None
@@ -65,8 +67,10 @@ class Sighting:
             return None
         kfs = self.teach.keyframes
         pos = self.position_estimate()
-        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h)) \
+        order = keyframe_order(kfs, h, pos if pos is not None else self.target(), self.teach.below(h),
+                               misses=self.kf_misses) \
             if self.cfg.vision.keyframe_choice == "overlap" else [self.teach.below(h)]
+        self._asked = tuple(kfs[j].index for j in order)
         fresh = self.bias.judgement(self._now, self.cfg.safety.recently_lost_s, self.cfg.safety.fix_timeout_s)
         preds: list[tuple[float, float] | None] = []
         for j in order:
@@ -102,6 +106,7 @@ class Sighting:
         if res is None or self.teach is None:
             return
         self.last_vision_kf = res.keyframe
+        self._count_misses(res)
         if isinstance(res, NoFix):
             self.bad_frames += 1
             self.last_consensus = res.consensus
@@ -126,6 +131,18 @@ class Sighting:
         out.info["innovation_m"] = self.last_gate.innovation_m
         out.info["fix_rel_ne"] = [round(float(x), 4) for x in visual - self.target()]
         out.info["gated_out"] = "no" if self.last_gate.accepted else "yes"
+
+    def _count_misses(self, res: Fix | NoFix) -> None:
+        """Remember which keyframes of the request failed on this frame (all of them on a NoFix, those
+        tried before the one that fixed otherwise): keyframe_order tries a keyframe that keeps failing
+        after the others, so a landing is not stuck on a keyframe the coverage model favours but the
+        matcher cannot use (a scale step the ORB pyramid does not bridge, a view across relief)."""
+        asked, self._asked = self._asked, ()
+        for idx in asked:
+            if isinstance(res, Fix) and idx == res.keyframe:
+                self.kf_misses.pop(idx, None)
+                return
+            self.kf_misses[idx] = self.kf_misses.get(idx, 0) + 1
 
     def _descent_keyframe(self, res: Fix, parent: KeyframeInfo, visual: F64, out: Outputs) -> None:
         """Ask the app to keep this frame as a landing keyframe (teach.descent_keyframes): descending, on a

@@ -307,9 +307,13 @@ class Localizer:
         )
 
     def judge(self, fit: RigidFit | None, matches: int, height_m: float, t: float,
-              keyframe_index: int) -> Fix | NoFix:
-        """Turn a rigid fit into a Fix, or the NoFix that the consensus and ambiguity rules demand."""
+              keyframe_index: int, tracking: bool = False) -> Fix | NoFix:
+        """Turn a rigid fit into a Fix, or the NoFix that the consensus and ambiguity rules demand.
+
+        tracking: the matches were gated by the estimator's prediction (vision.consensus_floor_tracking
+        applies instead of vision.consensus_floor)."""
         cfg = self.cfg
+        floor = min(cfg.consensus_floor, cfg.consensus_floor_tracking) if tracking else cfg.consensus_floor
         if fit is None:
             return NoFix(t, NoFixReason.NO_CONSENSUS, keyframe_index, matches, detail="no hypothesis")
         inl = fit.n_inliers
@@ -318,7 +322,7 @@ class Localizer:
             return NoFix(t, NoFixReason.AMBIGUOUS, keyframe_index, matches, inl, consensus,
                          detail=f"runner-up {fit.alt_support} vs {fit.best_support} at "
                                 f"{np.linalg.norm(fit.alt_t - fit.t):.2f} m")
-        if inl < cfg.min_inliers or consensus < cfg.consensus_floor:
+        if inl < cfg.min_inliers or consensus < floor:
             return NoFix(t, NoFixReason.NO_CONSENSUS, keyframe_index, matches, inl, consensus,
                          detail=f"{inl}/{matches} inliers")
         return Fix(t=t, keyframe=keyframe_index, dx=float(fit.t[0]), dy=float(fit.t[1]),
@@ -348,7 +352,8 @@ class Localizer:
                                   self.threshold_m(height_m), max_tilt_rad=math.radians(self.cfg.tilt_max_deg),
                                   prior_rad=math.radians(self.cfg.tilt_prior_deg),
                                   sigma_floor_m=0.5 * height_m / self.focal_px)
-            res = self.judge(fit, n, height_m, t, keyframe_index)
+            tracking = _prediction(predicted) is not None and self.cfg.gate_radius_m_per_m > 0.0
+            res = self.judge(fit, n, height_m, t, keyframe_index, tracking=tracking)
         if self.cfg.ambiguity_checks and isinstance(res, NoFix) and \
                 res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
             why = self.repetition_problem(m, keyframe)
