@@ -110,7 +110,10 @@ class Px4Rig(Rig):
     async def start_px4(cls, px4: Callable[..., Px4Process], workdir: Path, params: dict[str, float], *,
                         speed_factor: float, fps: float = 15.0, with_camera: bool = True,
                         mode: str = "guided") -> Px4Rig:
-        proc = px4(params={**PX4_LANDING_PARAMS, **params}, speed_factor=speed_factor)
+        # PX4's working folder (its log, px4.log, and its flight log, log/<date>/*.ulg) beside the app's
+        # records of the same flight, kept with the test's folder
+        (workdir / "px4").mkdir(parents=True, exist_ok=True)
+        proc = px4(params={**PX4_LANDING_PARAMS, **params}, speed_factor=speed_factor, workdir=workdir / "px4")
         gcs = GcsLink(0, target_system=proc.config.system_id, url=proc.config.gcs_url, mode_table=PX4_MODES)
         cfg = landing_config(proc.config.url, fps, autopilot="px4", mode=mode)
         rig = await cls.assemble(proc, gcs, workdir, cfg, HIL_STATE_QUATERNION, vision_speedup=speed_factor,
