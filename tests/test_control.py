@@ -115,5 +115,63 @@ def test_lead_takes_the_error_where_the_vehicle_will_be() -> None:
     cfg = ControlConfig(ki=0.0, disturbance_gain=0.0, lead_s=0.4)
     v = PositionController(cfg).update(0.0, np.array([1.0, 0.0]), 10.0, np.array([0.5, 0.0]))
     assert v[0] == pytest.approx(cfg.kp * (1.0 - 0.4 * 0.5))
-    plain = PositionController(ControlConfig(ki=0.0, disturbance_gain=0.0))
+    plain = PositionController(ControlConfig(ki=0.0, disturbance_gain=0.0, lead_s=0.0))
     assert plain.update(0.0, np.array([1.0, 0.0]), 10.0, np.array([0.5, 0.0]))[0] == pytest.approx(plain.cfg.kp)
+
+
+def test_bias_rate_is_the_ekf_velocity_error_the_fixes_show() -> None:
+    """An EKF whose position runs off at 0.15 m/s north while the vehicle stands: the fixes move the
+    bias at that rate, and the estimate carries it on between fixes."""
+    est = BiasEstimator(rate_window_s=1.0)
+    for i in range(15):
+        t = 10.0 + i / 12.0
+        est.update(t, np.array([0.15 * (t - 10.0), 0.0]), np.zeros(2), 1e-4, 0.8)
+    t_last = 10.0 + 14 / 12.0
+    assert est.rate(t_last) == pytest.approx([0.15, 0.0], abs=1e-6)
+    ekf = np.array([0.15 * (t_last + 0.1 - 10.0), 0.0])  # 0.1 s on, the EKF has run on
+    pos = est.position(ekf, t_last + 0.1)
+    assert pos is not None and np.hypot(*pos) < 0.01  # the vehicle has not moved
+    assert np.array_equal(est.rate(t_last + 1.5), np.zeros(2))  # no fix for longer than the window
+
+
+def test_bias_rate_ignores_a_change_of_keyframe_and_short_spans() -> None:
+    """A change of keyframe moves the fixes by the teach's chaining error at once: not a velocity."""
+    est = BiasEstimator(rate_window_s=1.0)
+    for i in range(12):
+        t = 10.0 + i / 12.0
+        kf, off = (3, 0.0) if i < 6 else (4, 0.2)
+        est.update(t, np.array([off, 0.0]), np.zeros(2), 1e-2, 0.8, kf)
+    assert est.rate(10.95) == pytest.approx([0.0, 0.0], abs=1e-9)
+    short = BiasEstimator(rate_window_s=1.0)
+    for i in range(3):
+        short.update(10.0 + i * 0.05, np.array([0.01 * i, 0.0]), np.zeros(2), 1e-4, 0.8)
+    assert np.array_equal(short.rate(10.1), np.zeros(2))  # three fixes in 0.1 s give no slope
+    off = BiasEstimator()  # the default: no rate at all
+    off.update(10.0, np.zeros(2), np.zeros(2), 1e-4, 0.8)
+    off.update(10.5, np.array([0.1, 0.0]), np.zeros(2), 1e-4, 0.8)
+    assert np.array_equal(off.rate(10.5), np.zeros(2))
+
+
+def test_feedforward_is_part_of_the_command_and_of_what_the_response_model_expects() -> None:
+    """The autopilot answers the command sent, feedforward included: a vehicle whose EKF velocity follows
+    it exactly shows no disturbance."""
+    cfg = ControlConfig(ki=0.0, lead_s=0.0)
+    pc = PositionController(cfg)
+    ff = np.array([0.1, -0.05])
+    v = pc.update(0.0, np.zeros(2), 5.0, np.zeros(2), ff)
+    assert v == pytest.approx(ff)
+    vel = np.zeros(2)
+    for k in range(1, 40):
+        vel = vel + (v - vel) * (1 - math.exp(-0.05 / cfg.response_tau_s)) if k * 0.05 > cfg.response_delay_s else vel
+        v = pc.update(k * 0.05, np.zeros(2), 5.0, vel, ff)
+    assert np.hypot(*pc.disturbance) < 0.02
+    assert v == pytest.approx(ff, abs=0.02)
+
+
+def test_lead_takes_the_vehicle_velocity_less_the_ekf_error() -> None:
+    """With the EKF's velocity error as feedforward, the lead uses the vehicle's own velocity: an EKF
+    that reads 0.2 m/s while the vehicle stands adds no lead."""
+    cfg = ControlConfig(ki=0.0, disturbance_gain=0.0, lead_s=0.5)
+    ff = np.array([0.2, 0.0])
+    v = PositionController(cfg).update(0.0, np.array([1.0, 0.0]), 10.0, np.array([0.2, 0.0]), ff)
+    assert v[0] == pytest.approx(cfg.kp * 1.0 + 0.2)

@@ -258,12 +258,15 @@ def test_single_wrong_fix_is_gated_out() -> None:
     m = machine_in(S.DESCEND_MATCH)
     for i in range(5):
         m.step(inp(100.1 + 0.07 * i, vision=fix(100.1 + 0.07 * i, dx=0.05)))
-    est = m.position_estimate()
-    assert est is not None
+    ekf = np.array([vs(100.5).position.north, vs(100.5).position.east])
+    est = m.bias.position(ekf, 100.5)  # where the estimate will be then (carried at the bias' rate)
+    assert est is not None and m.bias.bias is not None
+    bias = m.bias.bias.copy()
     out = m.step(inp(100.5, vision=fix(100.5, dx=3.0)))
     assert out.info["gated_out"] == "yes"
     after = m.position_estimate()
     assert after is not None and abs(after[0] - est[0]) < 1e-9
+    assert np.array_equal(m.bias.bias, bias)
 
 
 def test_descends_only_inside_the_cone() -> None:
@@ -666,3 +669,25 @@ def test_landing_keyframes_fill_the_gap_a_sideways_climb_leaves() -> None:
     vertical = machine_in(S.DESCEND_MATCH)  # teach(): every keyframe straight above the spot
     out = vertical.step(inp(100.1, h=4.0, vision=fix(100.1, kf=7, h=4.0)))
     assert out.descent_keyframe is None
+
+
+def test_setpoints_carry_the_ekf_velocity_error() -> None:
+    """An EKF that reads 0.2 m/s north while its position (and every fix) stays put: the autopilot's
+    velocity loop, flying on that velocity, would carry the vehicle south at 0.2 m/s under a zero
+    setpoint. The hold's setpoint carries the error (and the EKF's velocity answering it is no disturbance);
+    without the setting it does not."""
+    outs = {}
+    for window in (0.6, 0.0):
+        m = LandingMachine(Config(control={"ekf_velocity_window_s": window, "lead_s": 0.0}))
+        m.set_teach(teach())
+        m.state, m.entered_at, m.takeover_at, m.guided_seen = S.HOLD_1M, 100.0, 100.0, True
+        t, out = 100.0, None
+        while t < 101.5:
+            out = m.step(inp(t, h=1.0, vehicle=vs(t, h=1.0, vel=(0.2, 0.0, 0.0)), vision=fix(t, h=1.0, kf=3)))
+            t += 0.08
+        assert out is not None and out.setpoint is not None
+        outs[window] = out.setpoint
+        if window:
+            assert m.ekf_velocity_error(t) == pytest.approx([0.2, 0.0], abs=1e-6)
+    assert outs[0.6].north == pytest.approx(0.2, abs=0.03)  # the EKF's velocity answers it: no disturbance left
+    assert outs[0.0].north < -0.05  # without: the disturbance estimate pushes against the EKF's velocity

@@ -54,8 +54,13 @@ class PositionController:
         c = self.cfg
         return min(c.max_speed_m_s, max(c.min_speed_limit_m_s, c.max_speed_per_m * max(height_m, 0.0)))
 
-    def update(self, t: float, error_ne: F64, height_m: float, velocity_ne: F64 | None = None) -> F64:
+    def update(self, t: float, error_ne: F64, height_m: float, velocity_ne: F64 | None = None,
+               feedforward_ne: F64 | None = None) -> F64:
         """Velocity (north, east) in m/s that drives `error_ne` (target minus position) to zero.
+
+        `feedforward_ne` is added to the command (inside the speed limit, and in what the response model
+        expects): the EKF's velocity error the fixes show, which the autopilot's velocity loop, flying on
+        the EKF, would otherwise carry the vehicle at.
 
         With the vehicle's measured velocity, the difference between the velocity the autopilot should
         have by now (the commands sent, through a model of its response: response_delay_s of dead time,
@@ -68,7 +73,10 @@ class PositionController:
         dt = 0.0 if self.t_last is None else min(max(t - self.t_last, 0.0), 0.5)
         self.t_last = t
         if velocity_ne is not None and c.lead_s > 0.0:  # where the vehicle will be when this command acts
-            error_ne = np.asarray(error_ne, dtype=float) - c.lead_s * np.asarray(velocity_ne, dtype=float)
+            moving = np.asarray(velocity_ne, dtype=float)  # at the EKF's velocity less its error
+            if feedforward_ne is not None:
+                moving = moving - np.asarray(feedforward_ne, dtype=float)
+            error_ne = np.asarray(error_ne, dtype=float) - c.lead_s * moving
         if velocity_ne is not None and c.disturbance_gain > 0.0:
             vel = np.asarray(velocity_ne, dtype=float)
             if self.expected_velocity is None:
@@ -85,6 +93,8 @@ class PositionController:
         if n > c.integral_limit_m_s:  # anti-windup: bound the integral term itself
             self.integral *= c.integral_limit_m_s / n
         v = p + self.integral - c.disturbance_gain * self.disturbance
+        if feedforward_ne is not None:
+            v = v + np.asarray(feedforward_ne, dtype=float)
         speed = float(np.hypot(*v))
         if speed > limit:
             v *= limit / speed

@@ -5,6 +5,8 @@ a visual fix is exact but intermittent. Like ArduPilot's precision landing, we e
 offset from the visual frame: bias = ekf_position - visual_position. Between fixes the bias is held,
 so the position estimate (ekf - bias) follows the vehicle at telemetry rate; a fix updates the bias
 through a small Kalman filter after an innovation gate, so one wrong fix never moves the vehicle.
+The rate at which the accepted fixes move the bias is the EKF's velocity error (`rate`): the autopilot
+flies its velocity loop on the EKF, so the vehicle really moves at the EKF's velocity minus that rate.
 All positions are horizontal NED (north, east) in metres relative to the ground anchor keyframe.
 """
 
@@ -19,6 +21,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
+
+#: the EKF's velocity error is measured from at least this many accepted fixes ...
+RATE_MIN_FIXES = 4
+#: ... spread over at least this fraction of the window (as a uniform spread would be)
+RATE_MIN_SPAN = 0.4
 
 
 class Judgement(enum.Enum):
@@ -43,8 +50,11 @@ class BiasEstimator:
     fix replaces the bias, ungated (the position estimate is then the newest fix carried by the EKF)."""
 
     def __init__(self, *, drift_m_per_sqrt_s: float = 0.05, gate_sigma: float = 4.0, gate_min_m: float = 0.15,
-                 reject_limit: int = 6, reinit_consensus: float = 0.5, filtered: bool = True) -> None:
+                 reject_limit: int = 6, reinit_consensus: float = 0.5, filtered: bool = True,
+                 rate_window_s: float = 0.0, rate_max_m_s: float = 0.5) -> None:
         self.filtered = filtered
+        self.rate_window_s = rate_window_s
+        self.rate_max_m_s = rate_max_m_s
         self.drift_m_per_sqrt_s = drift_m_per_sqrt_s
         self.gate_sigma = gate_sigma
         self.gate_min_m = gate_min_m
@@ -57,16 +67,28 @@ class BiasEstimator:
         self.rejects = 0
         self.support = 0  # fixes accepted since the filter (re)started
         self._rejected: deque[F64] = deque(maxlen=reject_limit)  # the latest consecutive gated-out fixes
+        self._accepted: deque[tuple[float, F64, int]] = deque()  # (time, EKF minus visual, keyframe) of recent fixes
 
     def _predict(self, t: float) -> None:
         if self.t_update is not None and t > self.t_update:
             self.var_m2 += self.drift_m_per_sqrt_s**2 * (t - self.t_update)
             self.t_update = t
 
-    def update(self, t: float, ekf_ne: F64, visual_ne: F64, meas_var_m2: float, consensus: float) -> GateResult:
-        """Fold in one visual position (relative to the anchor) taken when the EKF read `ekf_ne`."""
+    def update(self, t: float, ekf_ne: F64, visual_ne: F64, meas_var_m2: float, consensus: float,
+               keyframe: int = 0) -> GateResult:
+        """Fold in one visual position (relative to the anchor, matched on `keyframe`) taken when the EKF
+        read `ekf_ne`."""
         z = np.asarray(ekf_ne, dtype=float) - np.asarray(visual_ne, dtype=float)
-        meas_var_m2 = max(meas_var_m2, 1e-6)
+        res = self._update(t, z, max(meas_var_m2, 1e-6), consensus)
+        if res.reinitialised:
+            self._accepted.clear()
+        if res.accepted and self.rate_window_s > 0.0:
+            self._accepted.append((t, z, keyframe))
+            while self._accepted and self._accepted[0][0] < t - self.rate_window_s:
+                self._accepted.popleft()
+        return res
+
+    def _update(self, t: float, z: F64, meas_var_m2: float, consensus: float) -> GateResult:
         if self.bias is None or not self.filtered:
             innov_m = 0.0 if self.bias is None else float(np.hypot(*(z - self.bias)))
             first = self.bias is None
@@ -111,12 +133,38 @@ class BiasEstimator:
         the estimate of where the vehicle is relative to the target does not jump."""
         if self.bias is not None:
             self.bias = self.bias + np.asarray(jump_ne, dtype=float)
+            self._accepted = deque((t, z + np.asarray(jump_ne, dtype=float), k) for t, z, k in self._accepted)
 
-    def position(self, ekf_ne: F64) -> F64 | None:
-        """Estimated position relative to the anchor, or None before the first accepted fix."""
+    def rate(self, now: float) -> F64:
+        """The EKF's velocity error (north, east; m/s): how fast the accepted fixes of the last
+        rate_window_s move the bias, each keyframe's fixes on their own (a change of keyframe moves the
+        fixes by the teach's chaining error, not in time). Zero with fewer than RATE_MIN_FIXES fixes in
+        the window, when the newest is older than the window, or beyond rate_max_m_s (not a velocity)."""
+        if self.rate_window_s <= 0.0 or len(self._accepted) < RATE_MIN_FIXES or \
+                now - self._accepted[-1][0] > self.rate_window_s:
+            return np.zeros(2)
+        sxx, sxz = 0.0, np.zeros(2)
+        for k in {k for _, _, k in self._accepted}:
+            ts = np.array([t for t, _, j in self._accepted if j == k])
+            zs = np.array([z for _, z, j in self._accepted if j == k])
+            dt = ts - ts.mean()
+            sxx += float(dt @ dt)
+            sxz += dt @ (zs - zs.mean(axis=0))
+        if sxx < (RATE_MIN_SPAN * self.rate_window_s) ** 2 / 12.0 * RATE_MIN_FIXES:
+            return np.zeros(2)  # too short a spread in time for a slope
+        r = sxz / sxx
+        return r if float(np.hypot(*r)) <= self.rate_max_m_s else np.zeros(2)
+
+    def position(self, ekf_ne: F64, now: float | None = None) -> F64 | None:
+        """Estimated position relative to the anchor, or None before the first accepted fix. With `now`,
+        the bias is carried on from the newest fix (its frame's time) at the EKF's velocity error, for at
+        most rate_window_s: the vehicle moved at that error while the frame was processed."""
         if self.bias is None:
             return None
-        return np.asarray(ekf_ne, dtype=float) - self.bias
+        bias = self.bias
+        if now is not None and self.t_fix is not None and self._accepted:
+            bias = bias + self.rate(self.t_fix) * min(max(now - self.t_fix, 0.0), self.rate_window_s)
+        return np.asarray(ekf_ne, dtype=float) - bias
 
     def fix_age(self, now: float) -> float:
         return math.inf if self.t_fix is None else now - self.t_fix

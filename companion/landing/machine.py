@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,6 +21,7 @@ from companion.geometry import vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
 from companion.landing.keyframes import keyframe_order
+from companion.landing.sighting import RATE_MAX_M_S
 from companion.landing.steps import Inputs, Outputs, Setpoint, Transition, VisionRequest
 from companion.landing.table import (
     _TABLE,
@@ -75,7 +77,9 @@ class LandingMachine(Touchdown):
         self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
                                   reject_limit=cfg.safety.gate_reject_limit,
                                   drift_m_per_sqrt_s=cfg.safety.ekf_drift_m_per_sqrt_s,
-                                  filtered=cfg.safety.fix_filter == "kalman")
+                                  filtered=cfg.safety.fix_filter == "kalman",
+                                  rate_window_s=cfg.control.ekf_velocity_window_s,
+                                  rate_max_m_s=RATE_MAX_M_S)
         self.pc = PositionController(cfg.control)
         self.history: list[Transition] = []
         self._reset_landing()
@@ -87,6 +91,7 @@ class LandingMachine(Touchdown):
         self._contact_since: float | None = None  # the app's own touchdown evidence holds since
         self._ekf_ne: F64 | None = None
         self._ekf_prev: tuple[float, F64, F64] | None = None  # last EKF position: time, NE, velocity NE
+        self._ekf_track: deque[tuple[float, F64, F64]] = deque()  # the EKF's recent positions (velocity error)
         self._mode: FlightMode | None = None  # the newest telemetry's mode
 
     def _reset_landing(self) -> None:
@@ -252,7 +257,8 @@ class LandingMachine(Touchdown):
         pos = self.position_estimate()
         if pos is None or self._height is None or self._stale(inp):
             return self._hold_setpoint()
-        v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp))
+        v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp),
+                           self.ekf_velocity_error(inp.now))
         return Setpoint(float(v[0]), float(v[1]), down)
 
     def _idle(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:

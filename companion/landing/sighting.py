@@ -5,6 +5,7 @@ A part of `LandingMachine` (companion.landing.machine), which sets every attribu
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +20,11 @@ from companion.teach.model import KeyframeInfo, TeachSummary
 from companion.types import Fix, NoFix, Severity, VehicleState
 
 F64 = NDArray[np.float64]
+
+#: the EKF's velocity error needs at least this many of its positions in the window
+EKF_TRACK_MIN = 4
+#: a larger velocity error is taken for a fault of the measurement and not used (m/s)
+RATE_MAX_M_S = 0.5
 
 
 class Sighting:
@@ -37,6 +43,7 @@ class Sighting:
     _height: float | None
     _ekf_ne: F64 | None
     _ekf_prev: tuple[float, F64, F64] | None
+    _ekf_track: deque[tuple[float, F64, F64]]
     _target_kf: KeyframeInfo | None
 
     def target(self) -> F64:
@@ -53,7 +60,7 @@ class Sighting:
 
     def position_estimate(self) -> F64 | None:
         """Estimated position relative to the anchor (NED, m), or None before a fix."""
-        return None if self._ekf_ne is None else self.bias.position(self._ekf_ne)
+        return None if self._ekf_ne is None else self.bias.position(self._ekf_ne, self._now)
 
     def vision_request(self) -> VisionRequest | None:
         """Keyframes to match the next frame against, or None when no vision is needed."""
@@ -84,6 +91,7 @@ class Sighting:
         ne = np.array([v.position.north, v.position.east])
         vel = np.array([v.velocity.north, v.velocity.east])
         prev, self._ekf_prev = self._ekf_prev, (v.position.t, ne, vel)
+        self._track_ekf(v.position.t, ne, vel)
         if prev is None:
             return
         t0, p0, v0 = prev
@@ -94,7 +102,37 @@ class Sighting:
         size = float(np.hypot(*jump))
         if 0.0 < self.cfg.safety.ekf_jump_m < size:
             self.bias.shift(jump)
+            self._ekf_track.clear()
             out.messages.append((Severity.WARNING, f"PL EKF position jumped {size:.1f} m: estimate held"))
+
+    def _track_ekf(self, t: float, ne: F64, vel: F64) -> None:
+        """The EKF's positions and velocities of the last control.ekf_velocity_window_s."""
+        window = self.cfg.control.ekf_velocity_window_s
+        if window <= 0.0 or (self._ekf_track and t <= self._ekf_track[-1][0]):
+            return
+        self._ekf_track.append((t, ne, vel))
+        while self._ekf_track[0][0] < t - window:
+            self._ekf_track.popleft()
+
+    def ekf_velocity_error(self, now: float) -> F64:
+        """How much faster than the vehicle the EKF says it moves (north, east; m/s), over the last
+        control.ekf_velocity_window_s: the EKF's mean velocity less the rate of its own position (an EKF
+        whose velocity runs off while the GPS holds its position), plus the rate at which the fixes move
+        the EKF-minus-visual bias (its position running off the vehicle's). The autopilot's velocity loop
+        flies on the EKF's velocity: sent a setpoint, the vehicle moves at the setpoint less this.
+        Zero without enough of either, or beyond RATE_MAX_M_S (not a velocity error)."""
+        track = self._ekf_track
+        window = self.cfg.control.ekf_velocity_window_s
+        if window <= 0.0 or len(track) < EKF_TRACK_MIN or now - track[-1][0] > window or \
+                track[-1][0] - track[0][0] < 0.5 * window:
+            return np.zeros(2)
+        ts = np.array([t for t, _, _ in track])
+        dt = ts - ts.mean()
+        pos = np.array([p for _, p, _ in track])
+        vel = np.array([v for _, _, v in track])
+        inconsistency = vel.mean(axis=0) - dt @ (pos - pos.mean(axis=0)) / float(dt @ dt)
+        err = inconsistency + self.bias.rate(now)
+        return err if float(np.hypot(*err)) <= RATE_MAX_M_S else np.zeros(2)
 
     def _fold_vision(self, inp: Inputs, out: Outputs) -> None:
         res = inp.vision
@@ -118,7 +156,8 @@ class Sighting:
         cov = np.asarray(res.cov, dtype=float)
         var = float(np.trace(cov[:2, :2]) / 2.0) if cov.shape[0] >= 2 and np.all(np.isfinite(cov)) else 1.0
         floor = (0.005 + 0.004 * max(res.height_m, 0.0)) ** 2
-        self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus)
+        self.last_gate = self.bias.update(res.t, np.array(ekf), visual, max(var, floor), res.consensus,
+                                          res.keyframe)
         self.fresh_fix = self.last_gate.accepted
         self._descent_keyframe(res, kf, visual, out)
         if self.fresh_fix:

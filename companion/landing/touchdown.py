@@ -74,7 +74,7 @@ class Touchdown(Sighting):
             out.setpoint = Setpoint(0.0, 0.0, down)  # straight down on the autopilot's velocity loop
             return None, ""
         err = self.target() - pos
-        vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp))
+        vel = self.pc.update(inp.now, err, max(h, 0.0), self._velocity(inp), self.ekf_velocity_error(inp.now))
         dt = 0.0 if self._final_t is None else max(0.0, inp.now - self._final_t)
         self._final_t = inp.now
         gate_h = c.touchdown_gate_height_m
@@ -110,6 +110,8 @@ class Touchdown(Sighting):
             return False, ""
         ground = self.teach.keyframes[0].height_m if self.teach is not None else 0.0
         v = self._velocity(inp)
+        if v is not None:  # the vehicle's own velocity: the EKF's, less its error
+            v = v - self.ekf_velocity_error(inp.now)
         tau = max(h - ground, 0.0) / c.touchdown_speed_m_s + c.response_delay_s
         miss = -err + (v * tau if v is not None else 0.0)
         e, m = float(np.hypot(*err)), float(np.hypot(*miss))
