@@ -340,12 +340,14 @@ class LandingMachine(Touchdown):
             return Event.TARGET_LEFT, v.mode.value
         pos = self.position_estimate()
         if self.fresh_fix_now() and pos is not None and self._height is not None and inp.vision is not None:
-            ekf = inp.vision_ekf_ne if inp.vision_ekf_ne is not None else (v.position.north, v.position.east)
             off = self.target() - pos
             att = v.attitude
+            # the absolute position (PX4) in the EKF's frame as it is now: the estimate `pos` is now's EKF
+            # position less the bias, so the target is that EKF position plus the offset (the EKF's position
+            # at the frame's time would add the vehicle's movement since then)
             out.target = LandingTarget(inp.vision.t, float(off[0]), float(off[1]), self._height,
-                                       ekf[0] + float(off[0]), ekf[1] + float(off[1]), v.position.down + self._height,
-                                       att.roll, att.pitch, att.yaw)
+                                       v.position.north + float(off[0]), v.position.east + float(off[1]),
+                                       v.position.down + self._height, att.roll, att.pitch, att.yaw)
         return None, ""
 
     def _return(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
