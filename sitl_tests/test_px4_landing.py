@@ -43,9 +43,12 @@ WEATHER = Weather()  # 3 m/s from 60 deg; drift 1.6 m N, -1.3 m E ramped over 12
 #: PX4's offboard loss: COM_OF_LOSS_T (s) after the last setpoint
 OF_LOSS_T_S = 1.0
 LANDING_TARGET_LIMIT_M = 0.20
-#: PX4's precision landing at the end of Return (units in docs/install.md): required (2), Return lands
+#: PX4's precision landing at the end of Return (units in docs/install.md): required (2), Return lands;
+#: MPC_XY_P 1.8 (default 0.95): PX4's position loop holds the target against SIH's EKF velocity error
+#: (0.1-0.25 m/s), which at the default gain carried the descent 0.1-0.4 m off its own setpoint
 PLD_PARAMS: dict[str, float] = {"RTL_PLD_MD": 2, "RTL_LAND_DELAY": 0, "PLD_HACC_RAD": 0.2, "PLD_FAPPR_ALT": 0.1,
-                                "PLD_BTOUT": 5.0, "PLD_SRCH_ALT": 10.0, "PLD_SRCH_TOUT": 10.0, "PLD_MAX_SRCH": 3}
+                                "PLD_BTOUT": 5.0, "PLD_SRCH_ALT": 10.0, "PLD_SRCH_TOUT": 10.0, "PLD_MAX_SRCH": 3,
+                                "MPC_XY_P": 1.8}
 #: PX4's own log line on each state of its precision landing (navigator/precland.cpp)
 PRECLAND_LINE = "Precland: switching to "
 
