@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,6 +21,7 @@ from companion.geometry import vertical_height, wrap_pi
 from companion.landing.control import PositionController, height_hold
 from companion.landing.estimator import BiasEstimator, GateResult, Judgement
 from companion.landing.keyframes import keyframe_order
+from companion.landing.sighting import RATE_MAX_M_S
 from companion.landing.steps import Inputs, Outputs, Setpoint, Transition, VisionRequest
 from companion.landing.table import (
     _TABLE,
@@ -75,7 +77,9 @@ class LandingMachine(Touchdown):
         self.bias = BiasEstimator(gate_sigma=cfg.safety.gate_sigma, gate_min_m=cfg.safety.gate_min_m,
                                   reject_limit=cfg.safety.gate_reject_limit,
                                   drift_m_per_sqrt_s=cfg.safety.ekf_drift_m_per_sqrt_s,
-                                  filtered=cfg.safety.fix_filter == "kalman")
+                                  filtered=cfg.safety.fix_filter == "kalman",
+                                  rate_window_s=cfg.control.ekf_velocity_window_s,
+                                  rate_max_m_s=RATE_MAX_M_S)
         self.pc = PositionController(cfg.control)
         self.history: list[Transition] = []
         self._reset_landing()
@@ -87,6 +91,7 @@ class LandingMachine(Touchdown):
         self._contact_since: float | None = None  # the app's own touchdown evidence holds since
         self._ekf_ne: F64 | None = None
         self._ekf_prev: tuple[float, F64, F64] | None = None  # last EKF position: time, NE, velocity NE
+        self._ekf_track: deque[tuple[float, F64, F64]] = deque()  # the EKF's recent positions (velocity error)
         self._mode: FlightMode | None = None  # the newest telemetry's mode
 
     def _reset_landing(self) -> None:
@@ -254,7 +259,8 @@ class LandingMachine(Touchdown):
         pos = self.position_estimate()
         if pos is None or self._height is None or self._stale(inp):
             return self._hold_setpoint()
-        v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp))
+        v = self.pc.update(inp.now, self.target() - pos, self._height, self._velocity(inp),
+                           self.ekf_velocity_error(inp.now))
         return Setpoint(float(v[0]), float(v[1]), down)
 
     def _idle(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
@@ -336,12 +342,14 @@ class LandingMachine(Touchdown):
             return Event.TARGET_LEFT, v.mode.value
         pos = self.position_estimate()
         if self.fresh_fix_now() and pos is not None and self._height is not None and inp.vision is not None:
-            ekf = inp.vision_ekf_ne if inp.vision_ekf_ne is not None else (v.position.north, v.position.east)
             off = self.target() - pos
             att = v.attitude
+            # the absolute position (PX4) in the EKF's frame as it is now: the estimate `pos` is now's EKF
+            # position less the bias, so the target is that EKF position plus the offset (the EKF's position
+            # at the frame's time would add the vehicle's movement since then)
             out.target = LandingTarget(inp.vision.t, float(off[0]), float(off[1]), self._height,
-                                       ekf[0] + float(off[0]), ekf[1] + float(off[1]), v.position.down + self._height,
-                                       att.roll, att.pitch, att.yaw)
+                                       v.position.north + float(off[0]), v.position.east + float(off[1]),
+                                       v.position.down + self._height, att.roll, att.pitch, att.yaw)
         return None, ""
 
     def _return(self, inp: Inputs, out: Outputs) -> tuple[Event | None, str]:
