@@ -11,6 +11,7 @@ import importlib
 COMMANDS: dict[str, tuple[str, str]] = {
     "check-autopilot": ("companion.cli.check_autopilot", "read the autopilot's settings and say what would stop the landing"),
     "check-config": ("companion.cli.check_config", "validate a configuration file and print the effective config"),
+    "data": ("companion.cli.data", "fetch the experiments' ground photographs (checksummed) into the user cache"),
     "experiment": ("companion.cli.experiment", "run the thesis' chapter-4 experiments in simulation (tables, CSV, plots)"),
     "render": ("companion.cli.render", "save what the downward camera sees at one pose"),
     "run": ("companion.cli.run", "run the companion service (real vehicle, camera and rangefinder)"),

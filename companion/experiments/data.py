@@ -1,7 +1,8 @@
 """Where the experiments' ground photographs come from, and the worlds built from them.
 
-The thesis' environments are mapped to real photographs in ../shared/data (present on development and
-CI machines only; an experiment that needs them says so and stops). Worlds with objects (the van, a
+The thesis' environments are mapped to real photographs, which `companion data fetch` brings into the
+user cache (on development and CI machines they are also in ../shared/data; an experiment that finds
+neither says so and stops). Worlds with objects (the van, a
 raised step) are written as world files so the standard `Scenario(world=...)` path flies them.
 """
 
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import DataMissing
+from companion.experiments.dataset import cache_dir, is_fetched
 from companion.sim.scenario import Scenario, takeoff_path
 from companion.sim.worldspec import ASSETS
 
@@ -53,18 +55,28 @@ THESIS_STATE_ESTIMATE = {"patio": (10, 183.0, 74.0, 2.0, 0.0), "grass1": (10, 35
 
 
 def data_dir(path: str | Path | None = None) -> Path:
-    """The texture folder (default ../shared/data beside the repository); DataMissing if absent."""
-    p = Path(path) if path is not None else DEFAULT_DATA
-    if not p.is_dir():
-        raise DataMissing(f"texture folder {p} not found: these experiments need the ground photographs of "
-                          "../shared/data (development/CI machines); pass --data DIR to point elsewhere")
-    return p
+    """The folder of ground photographs: `path` (--data) when given, else the cache that
+    `companion data fetch` fills, else ../shared/data beside the repository (development machines);
+    DataMissing, saying how to get them, when none is there."""
+    if path is not None:
+        p = Path(path)
+        if not p.is_dir():
+            raise DataMissing(f"texture folder {p} not found (--data DIR)")
+        return p
+    cache = cache_dir()
+    if is_fetched(cache):
+        return cache
+    if DEFAULT_DATA.is_dir():
+        return DEFAULT_DATA
+    raise DataMissing(f"the ground photographs are not in {cache}: run `companion data fetch` (or "
+                      "`companion data fetch --mirror DIR` offline), or pass --data DIR")
 
 
 def texture(data: Path, name: str) -> Path:
+    """The photograph `name` in the folder `data`; DataMissing if it is not there."""
     p = data / name
     if not p.is_file():
-        raise DataMissing(f"texture {name} not found in {data}")
+        raise DataMissing(f"texture {name} not found in {data} (`companion data fetch` brings it)")
     return p
 
 
