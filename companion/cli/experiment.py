@@ -24,6 +24,7 @@ from typing import Any
 
 from companion.errors import CompanionError
 from companion.experiments import EXPERIMENTS, EXTRA
+from companion.experiments.campaign import add_campaign_arguments
 from companion.experiments.runner import (
     Report,
     json_line,
@@ -38,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", choices=[*EXPERIMENTS, *EXTRA, "all"], help="experiment to run")
     p.add_argument("--trials", type=int, help="trials per condition (default: each experiment's own)")
     p.add_argument("--out", default="runs/experiments", help="output folder (one subfolder per experiment)")
-    p.add_argument("--jobs", type=int, default=2, help="parallel worker processes")
+    p.add_argument("--jobs", type=int, default=2, help="parallel worker processes (LocalCluster or pool)")
     p.add_argument("--data", help="folder of ground photographs (default: ../shared/data beside the repository)")
     p.add_argument("--docs", default="docs", help="with `all`: folder receiving results.md and results/*.png")
     p.add_argument("--keep", action="store_true", help="keep keyframe stores and frames of every flight (~25 MB each)")
@@ -47,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the table(s) as one JSON object on the last line")
     p.add_argument("--profile", choices=("field", "ideal"), default="field",
                    help="world profile of every flight (docs/world.md)")
+    add_campaign_arguments(p)
 
 
 def _module(name: str) -> ModuleType:
@@ -146,11 +148,19 @@ def _fly(names: list[str], counts: dict[str, int], out: Path, args: argparse.Nam
         s.scenario = replace(s.scenario, profile=s.profile or getattr(_module(s.experiment), "FIXED_PROFILE", args.profile))
     # the lens re-seen flights are the longest: start them first so the pool ends evenly
     specs.sort(key=lambda s: not s.post)
-    for n in plans:
-        shutil.rmtree(out / n, ignore_errors=True)
-    print(f"{len(specs)} flights in {args.jobs} processes: "
-          + ", ".join(f"{n} {len(p)}" for n, p in plans.items()), file=sys.stderr)
-    flown = run_specs(specs, jobs=args.jobs, label=args.name, journal=out / f"{args.name}.journal.jsonl")
+    journal = out / f"{args.name}.journal.jsonl"
+    if args.fresh or not journal.is_file():  # a fresh campaign; else the flights in the journal are kept
+        journal.unlink(missing_ok=True)
+        for n in plans:
+            shutil.rmtree(out / n, ignore_errors=True)
+    where = f"on the Dask cluster at {args.scheduler}" if args.scheduler else \
+        f"in {args.jobs} {'Dask worker processes' if args.engine == 'dask' else 'processes'}"
+    print(f"{len(specs)} flights {where}: " + ", ".join(f"{n} {len(p)}" for n, p in plans.items()), file=sys.stderr)
+    flown = run_specs(specs, jobs=args.jobs, label=args.name, journal=journal, engine=args.engine,
+                      scheduler=args.scheduler, limit=args.limit)
+    if len(flown) < len(specs):
+        raise CompanionError(f"{len(specs) - len(flown)} of {len(specs)} flights still to fly (--limit): run the "
+                             f"same command again to fly them; {journal} holds the {len(flown)} flown")
     results: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     for r in flown:
         results[r["experiment"]].append(r)

@@ -6,12 +6,14 @@ import argparse
 import json
 import math
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from companion.argtypes import finite_float
 from companion.config import ConfigError, load_config
+from companion.errors import CompanionError
+from companion.experiments.campaign import add_campaign_arguments, flight_key, run_campaign, scenario_identity
 from companion.landing.machine import LandingState
 from companion.sim.field import EFFECTS, PROFILES
 from companion.sim.scenario import HARNESS_FAULTS, SCENE_EFFECTS, SCENE_FAULTS, TRIAL_FAULTS, Fault, Scenario
@@ -31,8 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--path", choices=("straight", "diagonal", "curved"), default="diagonal")
     p.add_argument("--lens", choices=("fisheye", "pinhole"), default="fisheye")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--trials", type=int, default=1, help="number of seeded trials (parallel processes)")
-    p.add_argument("--jobs", type=int, default=2, help="parallel processes for --trials")
+    p.add_argument("--trials", type=int, default=1, help="number of seeded trials (a campaign: parallel processes)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes for --trials (LocalCluster or pool)")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of lockstep")
     p.add_argument("--no-effects", action="store_true", help="render without sensor noise and blur")
     p.add_argument("--profile", choices=PROFILES, default="field",
@@ -51,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inject a fault when the app enters STATE (repeatable), e.g. link_loss@DESCEND_MATCH:10, "
                         "no_land_detect@FINAL_DESCENT, range_dropout@ASCEND_RECORD:2; kinds: "
                         "companion.sim.scenario.HARNESS_FAULTS and abort, sigterm, disk_full, read_only, kill_app")
+    add_campaign_arguments(p)
 
 
 def _scenario(args: argparse.Namespace, seed: int) -> Scenario:
@@ -92,6 +95,27 @@ def parse_fault(text: str) -> Fault:
     return Fault(kind, state=state, duration_s=seconds)
 
 
+@dataclass(frozen=True)
+class SimFlight:
+    """One trial of `companion sim --trials`: what `fly_sim` needs in a worker, picklable."""
+
+    scenario: Scenario
+    config: str | None
+    out: str
+    realtime: bool
+    mode: str | None
+
+    def key(self) -> str:
+        """The campaign key: seed and the hash of the scenario and the effective configuration."""
+        cfg = load_config(self.config)
+        return flight_key("sim", "trial", self.scenario.seed, scenario_identity(self.scenario), cfg, self.realtime, self.mode)
+
+
+def fly_sim(job: SimFlight) -> dict[str, Any]:
+    """Fly one trial of a campaign (no report, no signal handlers: a worker's flight)."""
+    return _one(job.scenario, job.config, job.out, job.realtime, False, False, job.mode)
+
+
 def _one(sc: Scenario, config: str | None, out: str, realtime: bool, report: bool,
          handle_signals: bool = False, mode: str | None = None) -> dict[str, Any]:
     cfg = load_config(config)
@@ -129,16 +153,21 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({k: res[k] for k in ("landing_error_m", "baseline_error_m", "success", "states")}))
         return 0 if res["success"] else 3
-    results: list[dict[str, Any]] = []
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as ex:
-        futs = [ex.submit(_one, _scenario(args, args.seed + i), args.config, str(out / f"trial_{i:03d}"),
-                          args.realtime, False, False, args.mode) for i in range(args.trials)]
-        for n, f in enumerate(as_completed(futs), 1):
-            r = f.result()
-            results.append(r)
-            print(f"\r[{'#' * (20 * n // args.trials):<20}] {n}/{args.trials} last error "
-                  f"{r['landing_error_m']} m", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+    jobs = [SimFlight(_scenario(args, args.seed + i), args.config, str(out / f"trial_{i:03d}"), args.realtime,
+                      args.mode) for i in range(args.trials)]
+    journal = out / "sim.journal.jsonl"
+    if args.fresh:
+        journal.unlink(missing_ok=True)
+    try:
+        results = run_campaign(jobs, [j.key() for j in jobs], fly_sim, results=journal, engine=args.engine,
+                               jobs=max(1, args.jobs), scheduler=args.scheduler, limit=args.limit, label="trials")
+    except CompanionError as e:
+        print(f"sim: {e}", file=sys.stderr)
+        return 1
+    if len(results) < len(jobs):
+        print(f"sim: {len(jobs) - len(results)} of {len(jobs)} trials still to fly (--limit): run the same command "
+              f"again to fly them; {journal} holds the {len(results)} flown", file=sys.stderr)
+        return 1
     results.sort(key=lambda r: r["seed"])
     print(f"{'seed':>5} {'path':>9} {'wind':>9} {'error m':>8} {'RTL m':>7} ok  states")
     for r in results:

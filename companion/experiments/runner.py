@@ -2,8 +2,9 @@
 
 A trial is a `TrialSpec`: a seeded `Scenario`, configuration overrides, an optional world file and an
 optional post-processing step that runs in the same worker right after the flight. `run_specs` flies a
-list of them with a ProcessPoolExecutor and a progress bar on stderr; a trial that raises is recorded
-with its error (and counted as not landed) instead of taking the whole batch down.
+list of them as a campaign (companion.experiments.campaign: Dask distributed or the local process pool,
+each result journalled as it lands, resumable) with a progress bar on stderr; a trial that raises is
+recorded with its error (and counted as not landed) instead of taking the whole batch down.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
 from companion.config import Config, ConfigError, config_from_dict
+from companion.experiments.campaign import flight_key, json_safe, run_campaign, scenario_identity
+from companion.experiments.campaign import json_line as json_line  # re-exported for the experiment modules
 from companion.sim.scenario import Scenario
 
 #: states in which the app flies the vehicle (the landing proper)
@@ -169,52 +171,27 @@ def run_spec(spec: TrialSpec) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------- many trials
 
-def _fmt_s(s: float) -> str:
-    s = max(0.0, s)
-    return f"{int(s // 60)}m{int(s % 60):02d}s"
-
-
-def _progress(stream: IO[str], label: str, n: int, total: int, t0: float, last: dict[str, Any]) -> None:
-    el = time.monotonic() - t0
-    eta = el / n * (total - n) if n else 0.0
-    err = last.get("landing_error_m")
-    what = "error" if "error" in last else ("no landing" if err is None else f"{err:.3f} m")
-    bar = "#" * (24 * n // max(total, 1))
-    stream.write(f"\r{label} [{bar:<24}] {n}/{total} last {last.get('experiment', '')} "
-                 f"{last.get('group', '')}#{last.get('index', '')}: {what}; {_fmt_s(el)} elapsed, ETA {_fmt_s(eta)}  ")
-    stream.flush()
+def spec_key(spec: TrialSpec) -> str:
+    """The flight's campaign key: experiment, case, seed and the hash of all that decides the flight (the
+    scenario with its files by content, the effective configuration, the world file and the options);
+    not where its records go."""
+    try:
+        config: Any = make_config(spec.config, spec.record_live)
+    except ConfigError:
+        config = spec.config
+    return flight_key(spec.experiment, spec.label, spec.scenario.seed, scenario_identity(spec.scenario), config, spec.world_toml, spec.baseline,
+                      spec.post, spec.profile, spec.tags)
 
 
 def run_specs(specs: Sequence[TrialSpec], jobs: int = 2, fn: Callable[[TrialSpec], dict[str, Any]] = run_spec,
-              label: str = "trials", stream: IO[str] | None = None, journal: Path | None = None) -> list[dict[str, Any]]:
-    """Fly every spec (jobs > 1: in that many processes); results in the order of `specs`. With `journal`,
-    each result is also appended to that file as one JSON line when it comes in (a long run cut short
-    keeps what it flew)."""
-    stream = stream or sys.stderr
-    results: list[dict[str, Any] | None] = [None] * len(specs)
-    t0 = time.monotonic()
-
-    def done(i: int, n: int, r: dict[str, Any]) -> None:
-        results[i] = r
-        if journal is not None:
-            with journal.open("a", encoding="utf-8") as fh:
-                fh.write(json_line(r) + "\n")
-        _progress(stream, label, n, len(specs), t0, r)
-
-    if journal is not None:
-        journal.parent.mkdir(parents=True, exist_ok=True)
-        journal.write_text("", encoding="utf-8")
-    if jobs <= 1:
-        for i, s in enumerate(specs):
-            done(i, i + 1, fn(s))
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
-            futs = {ex.submit(fn, s): i for i, s in enumerate(specs)}
-            for n, f in enumerate(as_completed(futs), 1):
-                done(futs[f], n, f.result())
-    if specs:
-        stream.write("\n")
-    return [r for r in results if r is not None]
+              label: str = "trials", stream: IO[str] | None = None, journal: Path | None = None,
+              engine: str = "dask", scheduler: str | None = None, limit: int | None = None) -> list[dict[str, Any]]:
+    """Fly every spec on `engine` (campaign.run_campaign: a Dask LocalCluster of `jobs` processes, the
+    cluster at `scheduler`, or the local process pool; jobs <= 1: in this process); results in the order
+    of `specs`. With `journal`, each result is appended to that file as one JSON line when it comes in,
+    and the specs already there (by key) are not flown again: a campaign cut short resumes."""
+    return run_campaign(specs, [spec_key(s) for s in specs], fn, results=journal, engine=engine, jobs=jobs,
+                        scheduler=scheduler, limit=limit, label=label, stream=stream)
 
 
 # ---------------------------------------------------------------------------------------------- statistics
@@ -281,23 +258,6 @@ def markdown_table(columns: Sequence[str], rows: Sequence[Sequence[Any]], digits
     return "\n".join([head, sep, *body])
 
 
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
-def json_line(obj: Any) -> str:
-    """One JSON line; non-finite numbers become null."""
-    return json.dumps(_json_safe(obj))
-
-
 def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="", encoding="utf-8") as fh:
@@ -320,11 +280,11 @@ def write_report(report: Report, out_dir: Path) -> Path:
     write_csv(out_dir / "summary.csv", report.columns, report.rows)
     if report.trial_columns:
         write_csv(out_dir / "trials.csv", report.trial_columns, report.trial_rows)
-    (out_dir / "results.json").write_text(json.dumps(_json_safe(report.to_json()), indent=2), encoding="utf-8")
+    (out_dir / "results.json").write_text(json.dumps(json_safe(report.to_json()), indent=2), encoding="utf-8")
     return path
 
 
 def save_results(results: list[dict[str, Any]], path: Path) -> None:
     """Every trial's full result (for re-analysis without flying again)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_json_safe(results), indent=1), encoding="utf-8")
+    path.write_text(json.dumps(json_safe(results), indent=1), encoding="utf-8")
