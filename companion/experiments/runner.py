@@ -194,6 +194,20 @@ def run_specs(specs: Sequence[TrialSpec], jobs: int = 2, fn: Callable[[TrialSpec
                         scheduler=scheduler, limit=limit, label=label, stream=stream)
 
 
+#: the shortest complete flight the simulator offers (ideal world, calm, 2.5 m climb, 1 m out and back,
+#: landing from 2 m at 4 frames/s; about 20 s of simulated time): for campaign tests and benchmarks
+SHORT_SCENARIO = Scenario(profile="ideal", fly_out_m=1.0, wind_m_s=0.0, gust_m_s=0.0, path="straight", climb_to_m=2.5,
+                          rtl_alt_final_m=2.0, effects=False, offset_m=0.3, time_limit_s=90.0)
+SHORT_CONFIG = {"camera": {"fps": 4.0}, "teach": {"top_m": 1.5, "fine_until_m": 1.0},
+                "control": {"landing_start_height_m": 2.0, "hold_height_m": 0.6, "touchdown_wait_max_s": 0.5}}
+
+
+def short_specs(n: int, out: Path, first_seed: int = 1, experiment: str = "short") -> list[TrialSpec]:
+    """`n` of the shortest flights, seeds first_seed.., without the plain-RTL baseline."""
+    return [TrialSpec(experiment, "short", i, replace(SHORT_SCENARIO, seed=first_seed + i), str(out / f"short_{i:03d}"),
+                      config=SHORT_CONFIG, baseline=False) for i in range(n)]
+
+
 # ---------------------------------------------------------------------------------------------- statistics
 
 def finite(xs: Iterable[Any]) -> list[float]:
