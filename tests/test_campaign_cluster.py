@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -35,16 +34,15 @@ def cluster(tmp_path: Path) -> Iterator[str]:
     from distributed import Client
 
     address = f"tcp://127.0.0.1:{free_port()}"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     log = (tmp_path / "dask.log").open("w")
     procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
-                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT, env=env)]
+                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT)]
     try:
         for i in range(2):
             procs.append(subprocess.Popen(
                 [str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
                  "--no-dashboard", "--name", f"w{i}", "--local-directory", str(tmp_path / f"w{i}")],
-                stdout=log, stderr=subprocess.STDOUT, env=env))
+                stdout=log, stderr=subprocess.STDOUT))
         t0 = time.monotonic()
         with Client(address, timeout=30) as c:
             c.wait_for_workers(2, timeout=60)
