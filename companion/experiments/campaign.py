@@ -39,6 +39,14 @@ CONNECT_TIMEOUT_S = 10.0
 WORKER_TIMEOUT_S = 60.0
 
 
+#: Dask configuration of the LocalCluster's workers. Dask's nanny sets MALLOC_TRIM_THRESHOLD_ in the
+#: processes it spawns, which turns off glibc's adaptive mmap threshold: every large temporary array is
+#: then mapped and unmapped afresh, and the simulator's image arithmetic (texture blending, rendering)
+#: ran up to 4x slower; unset, a flight costs what it costs in the process pool. Workers started with
+#: `dask worker` need the same setting (docs/campaigns.md).
+WORKER_CONFIG: dict[str, Any] = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
 class CampaignError(CompanionError):
     """A campaign cannot run (no scheduler at the address, no workers) or some flights did not come back."""
 
@@ -156,6 +164,7 @@ def _where(fn: Callable[[T], dict[str, Any]], item: T) -> dict[str, Any]:
 def dask_client(jobs: int, scheduler: str | None = None) -> Iterator[Any]:
     """A Dask client: of the scheduler at `scheduler`, else of a LocalCluster of `jobs` worker processes
     (one thread each, loopback only, no dashboard)."""
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -174,8 +183,9 @@ def dask_client(jobs: int, scheduler: str | None = None) -> Iterator[Any]:
         with client:
             yield client
         return
-    with LocalCluster(n_workers=max(1, jobs), threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    with dask.config.set(WORKER_CONFIG), \
+            LocalCluster(n_workers=max(1, jobs), threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
 
