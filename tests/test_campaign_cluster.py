@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -34,18 +35,24 @@ def cluster(tmp_path: Path) -> Iterator[str]:
     from distributed import Client
 
     address = f"tcp://127.0.0.1:{free_port()}"
+    config = tmp_path / "dask-config"
+    config.mkdir()  # the worker set-up docs/campaigns.md asks for
+    (config / "companion.yaml").write_text("distributed:\n  nanny:\n    pre-spawn-environ:\n"
+                                           "      MALLOC_TRIM_THRESHOLD_: null\n")
+    env = {**os.environ, "DASK_CONFIG": str(config)}
     log = (tmp_path / "dask.log").open("w")
     procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
-                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT)]
+                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT, env=env)]
     try:
         for i in range(2):
             procs.append(subprocess.Popen(
                 [str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
                  "--no-dashboard", "--name", f"w{i}", "--local-directory", str(tmp_path / f"w{i}")],
-                stdout=log, stderr=subprocess.STDOUT))
+                stdout=log, stderr=subprocess.STDOUT, env=env))
         t0 = time.monotonic()
         with Client(address, timeout=30) as c:
             c.wait_for_workers(2, timeout=60)
+            assert set(c.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values()) == {None}
         print(f"cluster up in {time.monotonic() - t0:.1f} s", file=sys.stderr)
         yield address
     finally:

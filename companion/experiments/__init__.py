@@ -2,8 +2,9 @@
 
 One module per experiment; each exposes `NAME`, `TITLE`, `DEFAULT_TRIALS`, `plan(trials, out, data)`
 (the flights to fly, as `TrialSpec`s) and `analyse(results, out)` (tables, CSV and plots as a
-`Report`). `runner` flies the plans in parallel processes; `results_doc` writes docs/results.md.
-These are development tools: some experiments read the ground photographs in ../shared/data.
+`Report`). `runner` flies the plans as a campaign (`campaign`: Dask distributed or the local process
+pool, resumable); `results_doc` writes docs/results.md. Some experiments fly over the ground photographs
+that `companion data fetch` brings into the user cache (`dataset`, `data`).
 """
 
 from __future__ import annotations
