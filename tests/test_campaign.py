@@ -120,3 +120,28 @@ def test_unknown_engine_and_shared_keys_are_refused() -> None:
         run_campaign([1], ["k"], str, engine="threads")
     with pytest.raises(ValueError, match="share a key"):
         run_campaign([1, 2], ["k", "k"], str, jobs=1)
+
+
+def fake_sim_flight(job: Any) -> dict[str, Any]:
+    sc = job.scenario
+    return {"seed": sc.seed, "path": sc.path, "wind_m_s": sc.wind_m_s, "gust_m_s": sc.gust_m_s,
+            "landing_error_m": 0.01 * sc.seed, "baseline_error_m": 2.0, "success": True,
+            "states": ["IDLE", "LANDED"]}
+
+
+def test_companion_sim_trials_is_a_resumable_campaign(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    import companion.cli.sim as cli_sim
+
+    monkeypatch.setattr(cli_sim, "fly_sim", fake_sim_flight)
+    argv = ["sim", "--trials", "3", "--jobs", "1", "--seed", "5", "--out", str(tmp_path)]
+    assert main([*argv, "--limit", "2"]) == 1
+    assert "1 of 3 trials still to fly" in capsys.readouterr().err
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "2 of 3 flights already in" in err and "flying the other 1" in err
+    assert [line.split()[0] for line in out.splitlines()[1:4]] == ["5", "6", "7"]
+    rows = [json.loads(line) for line in (tmp_path / "sim.journal.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in rows) == [5, 6, 7] and all(r["key"].startswith("sim/trial/") for r in rows)
+    assert json.loads((tmp_path / "summary.json").read_text())["summary"]["trials"] == 3
+    assert main([*argv, "--fresh"]) == 0 and "already in" not in capsys.readouterr().err
