@@ -53,6 +53,10 @@ class DataMissing(CompanionError):
     """A texture folder or file the experiment needs is not there."""
 
 
+class CampaignError(CompanionError):
+    """A campaign cannot run (no scheduler at the address, no workers) or some flights did not come back."""
+
+
 class UnhandledEvent(RuntimeError):
     """The landing machine met a (state, event) pair its transition table has no row for (a programming
     error: every landing behaviour is a row of companion.landing.table)."""

@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any, TypeVar
 
-from companion.errors import CompanionError
+from companion.errors import CampaignError as CampaignError  # raised here; defined with the others
 
 T = TypeVar("T")
 
@@ -45,10 +45,6 @@ WORKER_TIMEOUT_S = 60.0
 #: ran up to 4x slower; unset, a flight costs what it costs in the process pool. Workers started with
 #: `dask worker` need the same setting (docs/campaigns.md).
 WORKER_CONFIG: dict[str, Any] = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
-
-
-class CampaignError(CompanionError):
-    """A campaign cannot run (no scheduler at the address, no workers) or some flights did not come back."""
 
 
 # ---------------------------------------------------------------------------------------------- keys
