@@ -15,6 +15,7 @@ again with the same file flies only the keys that are not in it; a line cut shor
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import IO, Any, TypeVar
 
 from companion.errors import CampaignError as CampaignError  # raised here; defined with the others
+from companion.experiments.dataset import sha256
 
 T = TypeVar("T")
 
@@ -74,7 +76,16 @@ def config_hash(*parts: Any) -> str:
 def _file_digest(path: str | None) -> str | None:
     if not path or not Path(path).is_file():
         return path
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    st = Path(path).stat()
+    return _digest_of(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _digest_of(path: str, size: int, mtime_ns: int) -> str:
+    """sha256 of a file, once per version of it (size and mtime in the key): every flight of a campaign on
+    the same photograph names it, and reading it for each key would read it once per flight."""
+    del size, mtime_ns  # part of the cache key only
+    return sha256(Path(path))
 
 
 def scenario_identity(sc: Any) -> dict[str, Any]:
