@@ -259,14 +259,20 @@ class Localizer:
         """Matches (live = query, keyframe = train), gated by `predicted` when given."""
         cfg = self.cfg
         allowed = None
-        pred = _prediction(predicted)
-        if pred is not None and cfg.gate_radius_m_per_m > 0.0:
+        pred = self._gate_centre(predicted)
+        if pred is not None:
             radius = cfg.gate_radius_m_per_m * max(height_m, keyframe.height_m)
             allowed = prediction_gate(live_ground, keyframe.ground, pred, radius,
                                       math.radians(cfg.gate_yaw_tolerance_deg))
         return match_descriptors(live_desc, keyframe.descriptors, cfg.ratio_test, cfg.max_hamming, allowed,
                                  train_points=keyframe.ground, repeat_hamming=cfg.repeat_hamming,
                                  repeat_separation_m=cfg.ambiguity_separation_m_per_m * keyframe.height_m)
+
+    def _gate_centre(self, predicted: Sequence[float] | None) -> tuple[float, ...] | None:
+        """The prediction the matches are gated around, or None when they are not gated (no usable
+        prediction, or the gate switched off)."""
+        pred = _prediction(predicted)
+        return pred if pred is not None and self.cfg.gate_radius_m_per_m > 0.0 else None
 
     def keyframe_repetition(self, keyframe: GroundFeatures) -> float:
         """Share of the keyframe's features with a distant look-alike in the keyframe itself
@@ -352,8 +358,7 @@ class Localizer:
                                   self.threshold_m(height_m), max_tilt_rad=math.radians(self.cfg.tilt_max_deg),
                                   prior_rad=math.radians(self.cfg.tilt_prior_deg),
                                   sigma_floor_m=0.5 * height_m / self.focal_px)
-            tracking = _prediction(predicted) is not None and self.cfg.gate_radius_m_per_m > 0.0
-            res = self.judge(fit, n, height_m, t, keyframe_index, tracking=tracking)
+            res = self.judge(fit, n, height_m, t, keyframe_index, tracking=self._gate_centre(predicted) is not None)
         if self.cfg.ambiguity_checks and isinstance(res, NoFix) and \
                 res.reason in (NoFixReason.TOO_FEW_MATCHES, NoFixReason.NO_CONSENSUS):
             why = self.repetition_problem(m, keyframe)
