@@ -28,6 +28,13 @@ RATE_MIN_FIXES = 4
 RATE_MIN_SPAN = 0.4
 
 
+def slope_sums(ts: F64, xs: F64) -> tuple[float, F64]:
+    """The least-squares slope of xs (rows) over ts as its two sums, sum(dt^2) and sum(dt * dx) about the
+    means: pooled over groups, sums add up; slope = second / first."""
+    dt = ts - ts.mean()
+    return float(dt @ dt), dt @ (xs - xs.mean(axis=0))
+
+
 class Judgement(enum.Enum):
     """What perception amounts to, so the state machine never reasons about raw inliers."""
 
@@ -145,11 +152,9 @@ class BiasEstimator:
             return np.zeros(2)
         sxx, sxz = 0.0, np.zeros(2)
         for k in {k for _, _, k in self._accepted}:
-            ts = np.array([t for t, _, j in self._accepted if j == k])
-            zs = np.array([z for _, z, j in self._accepted if j == k])
-            dt = ts - ts.mean()
-            sxx += float(dt @ dt)
-            sxz += dt @ (zs - zs.mean(axis=0))
+            xx, xz = slope_sums(np.array([t for t, _, j in self._accepted if j == k]),
+                                np.array([z for _, z, j in self._accepted if j == k]))
+            sxx, sxz = sxx + xx, sxz + xz
         if sxx < (RATE_MIN_SPAN * self.rate_window_s) ** 2 / 12.0 * RATE_MIN_FIXES:
             return np.zeros(2)  # too short a spread in time for a slope
         r = sxz / sxx

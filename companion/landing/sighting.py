@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.geometry import rot_2d, wrap_pi
-from companion.landing.estimator import BiasEstimator, GateResult, Judgement
+from companion.landing.estimator import BiasEstimator, GateResult, Judgement, slope_sums
 from companion.landing.keyframes import coverage_score, keyframe_order
 from companion.landing.steps import Inputs, Outputs, VisionRequest
 from companion.landing.table import LOCATING, LandingState, S
@@ -130,11 +130,8 @@ class Sighting:
         if window <= 0.0 or len(track) < EKF_TRACK_MIN or now - track[-1][0] > window or \
                 track[-1][0] - track[0][0] < 0.5 * window:
             return np.zeros(2)
-        ts = np.array([t for t, _, _ in track])
-        dt = ts - ts.mean()
-        pos = np.array([p for _, p, _ in track])
-        vel = np.array([v for _, _, v in track])
-        inconsistency = vel.mean(axis=0) - dt @ (pos - pos.mean(axis=0)) / float(dt @ dt)
+        sxx, sxp = slope_sums(np.array([t for t, _, _ in track]), np.array([p for _, p, _ in track]))
+        inconsistency = np.array([v for _, _, v in track]).mean(axis=0) - sxp / sxx
         err = inconsistency + self.bias.rate(now)
         return err if float(np.hypot(*err)) <= RATE_MAX_M_S else np.zeros(2)
 
